@@ -1,0 +1,5 @@
+//! gsd: few-shot 3D Gaussian Splatting with Guidance Score Distillation on wgpu.
+pub mod gpu;
+pub mod render;
+pub mod scene;
+pub mod splat;

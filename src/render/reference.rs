@@ -1,0 +1,1 @@
+//! CPU float64 reference renderer (tests and finite differences).

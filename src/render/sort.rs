@@ -1,0 +1,1 @@
+//! GPU radix sort and prefix sum.

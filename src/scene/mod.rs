@@ -1,0 +1,1 @@
+//! Scene loaders, cameras, few-shot splits and initial points.

@@ -1,0 +1,1 @@
+//! INRIA 3DGS PLY import/export.
