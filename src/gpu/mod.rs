@@ -30,7 +30,11 @@ pub struct GpuInfo {
 impl std::fmt::Display for GpuInfo {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(f, "adapter:                 {}", self.name)?;
-        writeln!(f, "backend:                 {} ({})", self.backend, self.device_type)?;
+        writeln!(
+            f,
+            "backend:                 {} ({})",
+            self.backend, self.device_type
+        )?;
         writeln!(f, "driver:                  {}", self.driver)?;
         writeln!(f, "f32 atomics:             {}", self.f32_atomics)?;
         writeln!(
@@ -39,12 +43,36 @@ impl std::fmt::Display for GpuInfo {
             self.subgroups, self.subgroup_min, self.subgroup_max
         )?;
         writeln!(f, "f16:                     {}", self.f16)?;
-        writeln!(f, "max buffer size:         {} MiB", self.max_buffer_size >> 20)?;
-        writeln!(f, "max storage binding:     {} MiB", self.max_storage_binding >> 20)?;
-        writeln!(f, "storage buffers/stage:   {}", self.max_storage_buffers_per_stage)?;
-        writeln!(f, "workgroup memory:        {} KiB", self.max_workgroup_storage >> 10)?;
-        writeln!(f, "invocations/workgroup:   {}", self.max_invocations_per_workgroup)?;
-        write!(f, "workgroups per dim:      {}", self.max_workgroups_per_dim)
+        writeln!(
+            f,
+            "max buffer size:         {} MiB",
+            self.max_buffer_size >> 20
+        )?;
+        writeln!(
+            f,
+            "max storage binding:     {} MiB",
+            self.max_storage_binding >> 20
+        )?;
+        writeln!(
+            f,
+            "storage buffers/stage:   {}",
+            self.max_storage_buffers_per_stage
+        )?;
+        writeln!(
+            f,
+            "workgroup memory:        {} KiB",
+            self.max_workgroup_storage >> 10
+        )?;
+        writeln!(
+            f,
+            "invocations/workgroup:   {}",
+            self.max_invocations_per_workgroup
+        )?;
+        write!(
+            f,
+            "workgroups per dim:      {}",
+            self.max_workgroups_per_dim
+        )
     }
 }
 
@@ -128,8 +156,8 @@ impl Gpu {
             max_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
             max_workgroups_per_dim: l.max_compute_workgroups_per_dimension,
             min_storage_offset_alignment: l.min_storage_buffer_offset_alignment,
-            subgroup_min: adapter.limits().min_subgroup_size,
-            subgroup_max: adapter.limits().max_subgroup_size,
+            subgroup_min: ainfo.subgroup_min_size,
+            subgroup_max: ainfo.subgroup_max_size,
         };
         Ok(Gpu {
             adapter,
@@ -233,9 +261,12 @@ impl Gpu {
         let slice = staging.slice(..);
         slice.map_async(wgpu::MapMode::Read, |r| r.expect("map readback buffer"));
         self.device
-            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: None,
+            })
             .expect("device poll");
-        let data = slice.get_mapped_range();
+        let data = slice.get_mapped_range().expect("mapped range");
         let out = bytemuck::cast_slice::<u8, T>(&data[..bytes as usize]).to_vec();
         drop(data);
         staging.unmap();
@@ -245,16 +276,26 @@ impl Gpu {
     /// Blocks until all submitted work is done (for benchmarks).
     pub fn wait(&self) {
         self.device
-            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: None,
+            })
             .expect("device poll");
     }
 
     /// Bind group for `pipeline` group 0 with `buffers` bound in order at bindings 0, 1, ...
-    pub fn bind(&self, pipeline: &wgpu::ComputePipeline, buffers: &[wgpu::BindingResource<'_>]) -> wgpu::BindGroup {
+    pub fn bind(
+        &self,
+        pipeline: &wgpu::ComputePipeline,
+        buffers: &[wgpu::BindingResource<'_>],
+    ) -> wgpu::BindGroup {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
-            .map(|(i, r)| wgpu::BindGroupEntry { binding: i as u32, resource: r.clone() })
+            .map(|(i, r)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: r.clone(),
+            })
             .collect();
         self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,

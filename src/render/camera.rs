@@ -31,21 +31,34 @@ impl Camera {
     pub fn from_json_file(path: &std::path::Path) -> Result<Camera> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading camera file {}", path.display()))?;
-        let cam: Camera = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a camera JSON {{width,height,fx,fy,cx,cy,world_to_camera}}", path.display()))?;
-        cam.validate().with_context(|| format!("camera file {}", path.display()))?;
+        let cam: Camera = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{}: not a camera JSON {{width,height,fx,fy,cx,cy,world_to_camera}}",
+                path.display()
+            )
+        })?;
+        cam.validate()
+            .with_context(|| format!("camera file {}", path.display()))?;
         Ok(cam)
     }
 
     pub fn validate(&self) -> Result<()> {
-        anyhow::ensure!(self.width > 0 && self.height > 0, "image size {}x{} is empty", self.width, self.height);
+        anyhow::ensure!(
+            self.width > 0 && self.height > 0,
+            "image size {}x{} is empty",
+            self.width,
+            self.height
+        );
         anyhow::ensure!(
             self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0,
             "focal lengths must be positive and finite (fx={}, fy={})",
             self.fx,
             self.fy
         );
-        anyhow::ensure!(self.cx.is_finite() && self.cy.is_finite(), "principal point is not finite");
+        anyhow::ensure!(
+            self.cx.is_finite() && self.cy.is_finite(),
+            "principal point is not finite"
+        );
         anyhow::ensure!(
             self.world_to_camera.iter().flatten().all(|v| v.is_finite()),
             "world_to_camera has non-finite entries"

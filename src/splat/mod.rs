@@ -47,9 +47,16 @@ impl Splats {
             ("sh", self.sh.len(), 3 * k * n),
         ];
         for (name, got, want) in checks {
-            anyhow::ensure!(got == want, "splats: {name} has {got} values, expected {want} for N={n}");
+            anyhow::ensure!(
+                got == want,
+                "splats: {name} has {got} values, expected {want} for N={n}"
+            );
         }
-        anyhow::ensure!(self.sh_degree <= 3, "splats: SH degree {} > 3", self.sh_degree);
+        anyhow::ensure!(
+            self.sh_degree <= 3,
+            "splats: SH degree {} > 3",
+            self.sh_degree
+        );
         Ok(())
     }
 }
