@@ -1,4 +1,5 @@
 //! gsd: few-shot 3D Gaussian Splatting with Guidance Score Distillation on wgpu.
+pub mod cli;
 pub mod gpu;
 pub mod render;
 pub mod scene;

@@ -219,6 +219,15 @@ impl Gpu {
             })
     }
 
+    /// A uniform buffer holding `data`.
+    pub fn uniform<T: bytemuck::Pod>(&self, label: &str, data: &T) -> wgpu::Buffer {
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: bytemuck::bytes_of(data),
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        })
+    }
+
     /// A zero-filled storage buffer of `bytes` bytes (rounded up to 4, minimum 4).
     pub fn buffer(&self, label: &str, bytes: u64) -> wgpu::Buffer {
         self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -324,12 +333,13 @@ pub fn storage_usage() -> wgpu::BufferUsages {
     wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST
 }
 
-/// One compute dispatch: pipeline, bound buffers and a 1-D workgroup count.
+/// One compute dispatch: pipeline, (binding, resource) pairs and a 1-D workgroup count
+/// (split into a 2-D grid when above the per-dimension limit; see [`Gpu::grid`]).
 pub fn dispatch(
     gpu: &Gpu,
     enc: &mut wgpu::CommandEncoder,
     pipeline: &wgpu::ComputePipeline,
-    buffers: &[wgpu::BindingResource<'_>],
+    buffers: &[(u32, wgpu::BindingResource<'_>)],
     groups: u32,
 ) {
     let bg = gpu.bind(pipeline, buffers);
