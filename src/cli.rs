@@ -4,7 +4,11 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(name = "gsd", version, about = "Few-shot 3D Gaussian Splatting with Guidance Score Distillation")]
+#[command(
+    name = "gsd",
+    version,
+    about = "Few-shot 3D Gaussian Splatting with Guidance Score Distillation"
+)]
 pub struct Cli {
     /// Pick a GPU adapter by (case-insensitive) substring of its name; also GSD_ADAPTER.
     #[arg(long, global = true)]

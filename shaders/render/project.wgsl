@@ -25,6 +25,8 @@
 // per Gaussian: Σ‖∂L/∂mean2d‖ (NDC units, as 3DGS), visible count, max radius (px)
 @group(0) @binding(18) var<storage, read_write> stats: array<f32>;
 @group(0) @binding(19) var<storage, read> proj_in: array<vec4<f32>>;
+// per Gaussian ∂L/∂(mean2d.x, mean2d.y, conic a, b, c): for parity tests and diagnostics
+@group(0) @binding(20) var<storage, read_write> v_proj2d: array<f32>;
 
 fn world_rot() -> mat3x3<f32> {
     // rows in the uniform; mat3x3 takes columns
@@ -195,6 +197,7 @@ fn write_zero_grads(i: u32) {
     v_opacities[i] = 0.0;
     let n = P.counts.w * 3u;
     for (var c = 0u; c < n; c++) { v_sh[i * n + c] = 0.0; }
+    for (var c = 0u; c < 5u; c++) { v_proj2d[5u * i + c] = 0.0; }
 }
 
 @compute @workgroup_size(256)
@@ -227,6 +230,11 @@ fn project_backward(
     let v_color = vec3<f32>(acc[6], acc[7], acc[8]);
     let v_z = acc[9];
     v_opacities[i] = acc[0] * opac * (1.0 - opac);
+    v_proj2d[5u * i] = v_xy.x;
+    v_proj2d[5u * i + 1u] = v_xy.y;
+    v_proj2d[5u * i + 2u] = v_conic.x;
+    v_proj2d[5u * i + 3u] = v_conic.y;
+    v_proj2d[5u * i + 4u] = v_conic.z;
 
     // densification statistics: screen-space gradient in NDC units as 3DGS accumulates it
     let ndc = v_xy * 0.5 * vec2<f32>(f32(P.dims.x), f32(P.dims.y));

@@ -221,11 +221,12 @@ impl Gpu {
 
     /// A uniform buffer holding `data`.
     pub fn uniform<T: bytemuck::Pod>(&self, label: &str, data: &T) -> wgpu::Buffer {
-        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some(label),
-            contents: bytemuck::bytes_of(data),
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-        })
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytemuck::bytes_of(data),
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            })
     }
 
     /// A zero-filled storage buffer of `bytes` bytes (rounded up to 4, minimum 4).
@@ -254,7 +255,18 @@ impl Gpu {
 
     /// Reads a buffer back to the CPU (blocking). For tests, exports and small scalars.
     pub fn read<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, count: usize) -> Vec<T> {
+        self.read_at(buffer, 0, count)
+    }
+
+    /// Reads `count` elements starting at element `first` (blocking).
+    pub fn read_at<T: bytemuck::Pod>(
+        &self,
+        buffer: &wgpu::Buffer,
+        first: usize,
+        count: usize,
+    ) -> Vec<T> {
         let bytes = (count * std::mem::size_of::<T>()) as u64;
+        let start = (first * std::mem::size_of::<T>()) as u64;
         if bytes == 0 {
             return Vec::new();
         }
@@ -265,7 +277,7 @@ impl Gpu {
             mapped_at_creation: false,
         });
         let mut enc = self.device.create_command_encoder(&Default::default());
-        enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.div_ceil(4) * 4);
+        enc.copy_buffer_to_buffer(buffer, start, &staging, 0, bytes.div_ceil(4) * 4);
         self.queue.submit(Some(enc.finish()));
         let slice = staging.slice(..);
         slice.map_async(wgpu::MapMode::Read, |r| r.expect("map readback buffer"));
@@ -292,17 +304,16 @@ impl Gpu {
             .expect("device poll");
     }
 
-    /// Bind group for `pipeline` group 0 with `buffers` bound in order at bindings 0, 1, ...
+    /// Bind group for `pipeline` group 0 with each resource at its binding number.
     pub fn bind(
         &self,
         pipeline: &wgpu::ComputePipeline,
-        buffers: &[wgpu::BindingResource<'_>],
+        buffers: &[(u32, wgpu::BindingResource<'_>)],
     ) -> wgpu::BindGroup {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
-            .enumerate()
             .map(|(i, r)| wgpu::BindGroupEntry {
-                binding: i as u32,
+                binding: *i,
                 resource: r.clone(),
             })
             .collect();

@@ -1,0 +1,493 @@
+//! GPU rasterizer: orchestration of the kernels in `shaders/render/`.
+//!
+//! Forward: project (per chunk of Gaussians) → depth sort → tiles-hit counts in depth order →
+//! exclusive scan → one read-back of the intersection count → emit (tile, slot) pairs → stable
+//! tile sort → per-tile ranges → per-tile compositing. Backward: per-tile compositing backward
+//! writing partial sums per intersection slot → per-Gaussian fixed-order sum and projection
+//! backward. No float atomics: gradients are bit-reproducible on one adapter.
+
+use super::sort::RadixSort;
+use super::{Camera, RenderSettings, FOV_CLAMP, TILE};
+use crate::gpu::{dispatch, Gpu};
+use crate::splat::Splats;
+use anyhow::{ensure, Result};
+use wgpu::{BindingResource, Buffer};
+
+const COMMON: &str = include_str!("../../shaders/render/common.wgsl");
+const PROJECT: &str = include_str!("../../shaders/render/project.wgsl");
+const BIN: &str = include_str!("../../shaders/render/bin.wgsl");
+const RASTERIZE: &str = include_str!("../../shaders/render/rasterize.wgsl");
+
+/// The WGSL sources of the render kernels as compiled (common prelude + family), for validation.
+pub fn shader_sources() -> Vec<(&'static str, String)> {
+    vec![
+        ("render/project", format!("{COMMON}\n{PROJECT}")),
+        ("render/bin", format!("{COMMON}\n{BIN}")),
+        ("render/rasterize", format!("{COMMON}\n{RASTERIZE}")),
+    ]
+}
+
+/// Per-intersection partial sums written by the backward compositing kernel.
+const NQ: u64 = 10;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rot: [[f32; 4]; 3],
+    intr: [f32; 4],
+    cam_center: [f32; 4],
+    background: [f32; 4],
+    clip: [f32; 4],
+    dims: [u32; 4],
+    counts: [u32; 4],
+    flags: [u32; 4],
+}
+
+/// Gaussian parameters on the GPU (same layout as [`Splats`]).
+pub struct GpuSplats {
+    pub means: Buffer,
+    pub log_scales: Buffer,
+    pub quats: Buffer,
+    pub opacities: Buffer,
+    pub sh: Buffer,
+    pub n: u32,
+    /// Stored SH degree (coefficients per channel = (d+1)²).
+    pub sh_degree: u32,
+}
+
+impl GpuSplats {
+    pub fn upload(gpu: &Gpu, s: &Splats) -> Result<GpuSplats> {
+        s.validate()?;
+        let n = s.len();
+        ensure!(
+            n <= u32::MAX as usize / 64,
+            "{n} Gaussians is more than the rasterizer supports"
+        );
+        gpu.check_binding(
+            "the SH coefficients",
+            (s.sh.len() * 4) as u64 / chunks_for(gpu, n, s.sh_degree) as u64,
+        )?;
+        Ok(GpuSplats {
+            means: gpu.buffer_from("means", &s.means),
+            log_scales: gpu.buffer_from("log_scales", &s.log_scales),
+            quats: gpu.buffer_from("quats", &s.quats),
+            opacities: gpu.buffer_from("opacities", &s.opacities),
+            sh: gpu.buffer_from("sh", &s.sh),
+            n: n as u32,
+            sh_degree: s.sh_degree,
+        })
+    }
+
+    pub fn coeffs(&self) -> u32 {
+        (self.sh_degree + 1) * (self.sh_degree + 1)
+    }
+
+    /// Reads the parameters back (tests, export).
+    pub fn download(&self, gpu: &Gpu) -> Splats {
+        let n = self.n as usize;
+        Splats {
+            means: gpu.read(&self.means, 3 * n),
+            log_scales: gpu.read(&self.log_scales, 3 * n),
+            quats: gpu.read(&self.quats, 4 * n),
+            opacities: gpu.read(&self.opacities, n),
+            sh: gpu.read(&self.sh, 3 * self.coeffs() as usize * n),
+            sh_degree: self.sh_degree,
+        }
+    }
+}
+
+/// Gradients with respect to every Gaussian parameter (same layout as [`GpuSplats`]).
+pub struct GpuGrads {
+    pub means: Buffer,
+    pub log_scales: Buffer,
+    pub quats: Buffer,
+    pub opacities: Buffer,
+    pub sh: Buffer,
+    /// [N*5]: ∂L/∂(mean2d x, y) in pixels and ∂L/∂(conic a, b, c).
+    pub proj2d: Buffer,
+}
+
+impl GpuGrads {
+    pub fn new(gpu: &Gpu, splats: &GpuSplats) -> GpuGrads {
+        let n = splats.n as u64;
+        GpuGrads {
+            means: gpu.buffer("v_means", 12 * n),
+            log_scales: gpu.buffer("v_log_scales", 12 * n),
+            quats: gpu.buffer("v_quats", 16 * n),
+            opacities: gpu.buffer("v_opacities", 4 * n),
+            sh: gpu.buffer("v_sh", 12 * splats.coeffs() as u64 * n),
+            proj2d: gpu.buffer("v_proj2d", 20 * n),
+        }
+    }
+
+    pub fn download(&self, gpu: &Gpu, splats: &GpuSplats) -> Splats {
+        let n = splats.n as usize;
+        Splats {
+            means: gpu.read(&self.means, 3 * n),
+            log_scales: gpu.read(&self.log_scales, 3 * n),
+            quats: gpu.read(&self.quats, 4 * n),
+            opacities: gpu.read(&self.opacities, n),
+            sh: gpu.read(&self.sh, 3 * splats.coeffs() as usize * n),
+            sh_degree: splats.sh_degree,
+        }
+    }
+}
+
+/// Outputs of a forward pass plus what its backward needs.
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    /// [H*W*4]: rgb over the background, accumulated alpha.
+    pub img: Buffer,
+    /// [H*W]: Σ wᵢ·zᵢ (alpha-weighted camera depth); divide by alpha for the normalised depth.
+    pub depth: Buffer,
+    pub num_intersections: u32,
+    params: Vec<Buffer>,
+    global: Buffer,
+    proj: Buffer,
+    rank: Buffer,
+    offsets: Buffer,
+    isect_vals: Buffer,
+    isect_gauss: Buffer,
+    ranges: Buffer,
+    final_t: Buffer,
+    last: Buffer,
+}
+
+/// Per-Gaussian densification statistics accumulated by every backward pass:
+/// [N*3] = Σ‖∂L/∂mean2d‖ (NDC units), times visible, max 2D radius in pixels.
+pub fn new_stats(gpu: &Gpu, n: u32) -> Buffer {
+    gpu.buffer("densify_stats", 12 * n as u64)
+}
+
+/// Number of chunks the per-Gaussian inputs are split into so each binding fits the limit.
+fn chunks_for(gpu: &Gpu, n: usize, sh_degree: u32) -> usize {
+    let per = chunk_size(gpu, sh_degree) as usize;
+    n.div_ceil(per).max(1)
+}
+
+/// Gaussians per chunk: the largest multiple of 256 whose SH binding fits (256 Gaussians keep
+/// every binding offset aligned to 256 bytes).
+fn chunk_size(gpu: &Gpu, sh_degree: u32) -> u32 {
+    let k = (sh_degree + 1) * (sh_degree + 1);
+    let per_gaussian = 12 * k as u64;
+    let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size);
+    let c = (limit / per_gaussian) / 256 * 256;
+    c.clamp(256, 1 << 24) as u32
+}
+
+fn slice(buf: &Buffer, offset: u64, size: u64) -> BindingResource<'_> {
+    BindingResource::Buffer(wgpu::BufferBinding {
+        buffer: buf,
+        offset,
+        size: std::num::NonZeroU64::new(size.max(4)),
+    })
+}
+
+pub struct Rasterizer {
+    sort: RadixSort,
+}
+
+impl Rasterizer {
+    pub fn new(gpu: &Gpu) -> Rasterizer {
+        Rasterizer {
+            sort: RadixSort::new(gpu),
+        }
+    }
+
+    fn params(
+        &self,
+        cam: &Camera,
+        s: &RenderSettings,
+        splats: &GpuSplats,
+        chunk: (u32, u32),
+    ) -> Params {
+        let m = &cam.world_to_camera;
+        let c = cam.center();
+        let tiles_x = cam.width.div_ceil(TILE);
+        let tiles_y = cam.height.div_ceil(TILE);
+        Params {
+            rot: [m[0], m[1], m[2]],
+            intr: [cam.fx, cam.fy, cam.cx, cam.cy],
+            cam_center: [c[0], c[1], c[2], 0.0],
+            background: [s.background[0], s.background[1], s.background[2], 0.0],
+            clip: [s.near, s.far, s.eps2d, FOV_CLAMP],
+            dims: [cam.width, cam.height, tiles_x, tiles_y],
+            counts: [
+                chunk.1,
+                chunk.0,
+                s.sh_degree.min(splats.sh_degree),
+                splats.coeffs(),
+            ],
+            flags: [s.detach_view_dir as u32, splats.n, 0, 0],
+        }
+    }
+
+    /// Chunks (offset, count) of the Gaussian range.
+    fn chunks(gpu: &Gpu, splats: &GpuSplats) -> Vec<(u32, u32)> {
+        let size = chunk_size(gpu, splats.sh_degree);
+        let mut out = Vec::new();
+        let mut off = 0;
+        while off < splats.n {
+            let cnt = size.min(splats.n - off);
+            out.push((off, cnt));
+            off += cnt;
+        }
+        if out.is_empty() {
+            out.push((0, 0));
+        }
+        out
+    }
+
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        splats: &GpuSplats,
+        cam: &Camera,
+        s: &RenderSettings,
+    ) -> Result<Frame> {
+        cam.validate()?;
+        let n = splats.n as u64;
+        let (w, h) = (cam.width, cam.height);
+        let pixels = w as u64 * h as u64;
+        let tiles = w.div_ceil(TILE) * h.div_ceil(TILE);
+        gpu.check_binding("the projected Gaussians", 48 * n)?;
+        gpu.check_binding("the output image", 16 * pixels)?;
+
+        let chunks = Self::chunks(gpu, splats);
+        let params: Vec<Buffer> = chunks
+            .iter()
+            .map(|&c| gpu.uniform("params", &self.params(cam, s, splats, c)))
+            .collect();
+        let mut gp = self.params(cam, s, splats, (0, splats.n));
+        let global = gpu.uniform("params_global", &gp);
+
+        let proj = gpu.buffer("proj", 48 * n);
+        let tiles_hit = gpu.buffer("tiles_hit", 4 * n);
+        let depth_keys = gpu.buffer("depth_keys", 4 * n);
+        let depth_vals = gpu.buffer("depth_vals", 4 * n);
+        let counts_sorted = gpu.buffer("counts_sorted", 4 * n);
+        let rank = gpu.buffer("rank", 4 * n);
+        let offsets = gpu.buffer("offsets", 4 * (n + 1));
+
+        let project = gpu.pipeline(
+            "render/project",
+            &format!("{COMMON}\n{PROJECT}"),
+            "project_forward",
+        );
+        let bin_src = format!("{COMMON}\n{BIN}");
+        let gather = gpu.pipeline("render/bin", &bin_src, "gather_counts");
+        let emit = gpu.pipeline("render/bin", &bin_src, "emit_intersections");
+        let ranges_p = gpu.pipeline("render/bin", &bin_src, "tile_ranges");
+        let raster = gpu.pipeline(
+            "render/rasterize",
+            &format!("{COMMON}\n{RASTERIZE}"),
+            "rasterize_forward",
+        );
+
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        let k3 = 12 * splats.coeffs() as u64;
+        for (&(off, cnt), pb) in chunks.iter().zip(&params) {
+            let (o, c) = (off as u64, cnt as u64);
+            dispatch(
+                gpu,
+                &mut enc,
+                &project,
+                &[
+                    (0, pb.as_entire_binding()),
+                    (1, slice(&splats.means, 12 * o, 12 * c)),
+                    (2, slice(&splats.log_scales, 12 * o, 12 * c)),
+                    (3, slice(&splats.quats, 16 * o, 16 * c)),
+                    (4, slice(&splats.opacities, 4 * o, 4 * c)),
+                    (5, slice(&splats.sh, k3 * o, k3 * c)),
+                    (6, proj.as_entire_binding()),
+                    (7, tiles_hit.as_entire_binding()),
+                    (8, depth_keys.as_entire_binding()),
+                    (9, depth_vals.as_entire_binding()),
+                ],
+                cnt.div_ceil(256),
+            );
+        }
+        self.sort
+            .sort(gpu, &mut enc, &depth_keys, &depth_vals, splats.n, 32);
+        let groups = splats.n.div_ceil(256);
+        dispatch(
+            gpu,
+            &mut enc,
+            &gather,
+            &[
+                (0, global.as_entire_binding()),
+                (1, tiles_hit.as_entire_binding()),
+                (2, depth_vals.as_entire_binding()),
+                (3, counts_sorted.as_entire_binding()),
+                (4, rank.as_entire_binding()),
+            ],
+            groups,
+        );
+        self.sort
+            .exclusive_scan(gpu, &mut enc, &counts_sorted, &offsets, splats.n);
+        gpu.queue.submit(Some(enc.finish()));
+        // The one read-back per frame: the intersection count sizes the next buffers.
+        let m = gpu.read_at::<u32>(&offsets, n as usize, 1)[0];
+        gpu.check_binding("the intersection list", 4 * m as u64)?;
+        gpu.check_binding("the per-intersection gradients", 4 * NQ * m as u64)?;
+
+        gp.flags[2] = m;
+        gpu.queue.write_buffer(&global, 0, bytemuck::bytes_of(&gp));
+        let isect_keys = gpu.buffer("isect_keys", 4 * m as u64);
+        let isect_vals = gpu.buffer("isect_vals", 4 * m as u64);
+        let isect_gauss = gpu.buffer("isect_gauss", 4 * m as u64);
+        let ranges = gpu.buffer("ranges", 8 * tiles as u64);
+        let img = gpu.buffer("img", 16 * pixels);
+        let depth = gpu.buffer("depth", 4 * pixels);
+        let final_t = gpu.buffer("final_t", 4 * pixels);
+        let last = gpu.buffer("last", 4 * pixels);
+
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        if m > 0 {
+            dispatch(
+                gpu,
+                &mut enc,
+                &emit,
+                &[
+                    (0, global.as_entire_binding()),
+                    (1, tiles_hit.as_entire_binding()),
+                    (2, depth_vals.as_entire_binding()),
+                    (5, proj.as_entire_binding()),
+                    (6, offsets.as_entire_binding()),
+                    (7, isect_keys.as_entire_binding()),
+                    (8, isect_vals.as_entire_binding()),
+                    (9, isect_gauss.as_entire_binding()),
+                ],
+                groups,
+            );
+            let tile_bits = 32 - (tiles.max(2) - 1).leading_zeros();
+            self.sort
+                .sort(gpu, &mut enc, &isect_keys, &isect_vals, m, tile_bits);
+            dispatch(
+                gpu,
+                &mut enc,
+                &ranges_p,
+                &[
+                    (0, global.as_entire_binding()),
+                    (10, isect_keys.as_entire_binding()),
+                    (11, ranges.as_entire_binding()),
+                ],
+                m.div_ceil(256),
+            );
+        }
+        dispatch(
+            gpu,
+            &mut enc,
+            &raster,
+            &[
+                (0, global.as_entire_binding()),
+                (1, proj.as_entire_binding()),
+                (2, isect_vals.as_entire_binding()),
+                (3, isect_gauss.as_entire_binding()),
+                (4, ranges.as_entire_binding()),
+                (5, img.as_entire_binding()),
+                (6, depth.as_entire_binding()),
+                (7, final_t.as_entire_binding()),
+                (8, last.as_entire_binding()),
+            ],
+            tiles,
+        );
+        gpu.queue.submit(Some(enc.finish()));
+        Ok(Frame {
+            width: w,
+            height: h,
+            img,
+            depth,
+            num_intersections: m,
+            params,
+            global,
+            proj,
+            rank,
+            offsets,
+            isect_vals,
+            isect_gauss,
+            ranges,
+            final_t,
+            last,
+        })
+    }
+
+    /// Gradients of L given ∂L/∂img [H*W*4] and ∂L/∂depth [H*W] (alpha-weighted depth) into
+    /// `grads`; densification statistics accumulate into `stats` ([`new_stats`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        gpu: &Gpu,
+        splats: &GpuSplats,
+        frame: &Frame,
+        v_img: &Buffer,
+        v_depth: &Buffer,
+        grads: &GpuGrads,
+        stats: &Buffer,
+    ) {
+        let m = frame.num_intersections as u64;
+        let tiles = frame.width.div_ceil(TILE) * frame.height.div_ceil(TILE);
+        let isect_grads = gpu.buffer("isect_grads", 4 * NQ * m);
+        let raster = gpu.pipeline(
+            "render/rasterize",
+            &format!("{COMMON}\n{RASTERIZE}"),
+            "rasterize_backward",
+        );
+        let project = gpu.pipeline(
+            "render/project",
+            &format!("{COMMON}\n{PROJECT}"),
+            "project_backward",
+        );
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        if m > 0 {
+            dispatch(
+                gpu,
+                &mut enc,
+                &raster,
+                &[
+                    (0, frame.global.as_entire_binding()),
+                    (1, frame.proj.as_entire_binding()),
+                    (2, frame.isect_vals.as_entire_binding()),
+                    (3, frame.isect_gauss.as_entire_binding()),
+                    (4, frame.ranges.as_entire_binding()),
+                    (9, v_img.as_entire_binding()),
+                    (10, v_depth.as_entire_binding()),
+                    (11, isect_grads.as_entire_binding()),
+                    (12, frame.final_t.as_entire_binding()),
+                    (13, frame.last.as_entire_binding()),
+                ],
+                tiles,
+            );
+        }
+        let k3 = 12 * splats.coeffs() as u64;
+        for (&(off, cnt), pb) in Self::chunks(gpu, splats).iter().zip(&frame.params) {
+            let (o, c) = (off as u64, cnt as u64);
+            dispatch(
+                gpu,
+                &mut enc,
+                &project,
+                &[
+                    (0, pb.as_entire_binding()),
+                    (1, slice(&splats.means, 12 * o, 12 * c)),
+                    (2, slice(&splats.log_scales, 12 * o, 12 * c)),
+                    (3, slice(&splats.quats, 16 * o, 16 * c)),
+                    (5, slice(&splats.sh, k3 * o, k3 * c)),
+                    (10, frame.rank.as_entire_binding()),
+                    (11, frame.offsets.as_entire_binding()),
+                    (12, isect_grads.as_entire_binding()),
+                    (13, slice(&grads.means, 12 * o, 12 * c)),
+                    (14, slice(&grads.log_scales, 12 * o, 12 * c)),
+                    (15, slice(&grads.quats, 16 * o, 16 * c)),
+                    (16, slice(&grads.opacities, 4 * o, 4 * c)),
+                    (17, slice(&grads.sh, k3 * o, k3 * c)),
+                    (18, stats.as_entire_binding()),
+                    (19, frame.proj.as_entire_binding()),
+                    (20, slice(&grads.proj2d, 20 * o, 20 * c)),
+                ],
+                cnt.div_ceil(256),
+            );
+        }
+        gpu.queue.submit(Some(enc.finish()));
+    }
+}
