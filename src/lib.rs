@@ -2,5 +2,6 @@
 pub mod cli;
 pub mod gpu;
 pub mod render;
+pub mod rng;
 pub mod scene;
 pub mod splat;

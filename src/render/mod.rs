@@ -1,6 +1,7 @@
 //! The differentiable tile rasterizer: projection, sorting, compositing and their backward.
 
 pub mod camera;
+pub mod image;
 pub mod raster;
 pub mod reference;
 pub mod sort;

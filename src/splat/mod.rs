@@ -1,5 +1,6 @@
 //! The Gaussian model on the CPU side: parameters in gsplat's conventions.
 
+pub mod demo;
 pub mod ply;
 
 /// Number of SH coefficients per colour channel for degree `d`.
