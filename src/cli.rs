@@ -8,7 +8,11 @@ use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
-#[command(name = "gsd", version, about = "Few-shot 3D Gaussian Splatting with Guidance Score Distillation")]
+#[command(
+    name = "gsd",
+    version,
+    about = "Few-shot 3D Gaussian Splatting with Guidance Score Distillation"
+)]
 pub struct Cli {
     /// Pick a GPU adapter by (case-insensitive) substring of its name; also GSD_ADAPTER.
     #[arg(long, global = true)]
@@ -76,7 +80,10 @@ fn render(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
     let gpu = Gpu::new(adapter)?;
     eprintln!("adapter: {} ({})", gpu.info.name, gpu.info.backend);
     let settings = RenderSettings {
-        sh_degree: a.sh_degree.unwrap_or(splats.sh_degree).min(splats.sh_degree),
+        sh_degree: a
+            .sh_degree
+            .unwrap_or(splats.sh_degree)
+            .min(splats.sh_degree),
         background: [a.background[0], a.background[1], a.background[2]],
         ..Default::default()
     };
@@ -99,7 +106,10 @@ fn render(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
         let alpha: Vec<f32> = img.chunks_exact(4).map(|p| p[3]).collect();
         let (lo, hi) = crate::render::image::save_depth(dp, &depth, &alpha, cam.width, cam.height)
             .with_context(|| format!("depth output {}", dp.display()))?;
-        eprintln!("depth {}: 16-bit, 1..65535 = {lo:.4}..{hi:.4} (camera z), 0 = empty", dp.display());
+        eprintln!(
+            "depth {}: 16-bit, 1..65535 = {lo:.4}..{hi:.4} (camera z), 0 = empty",
+            dp.display()
+        );
     }
     Ok(())
 }

@@ -17,11 +17,25 @@ pub fn demo_camera(width: u32, height: u32) -> Camera {
         fy: f,
         cx: 0.5 * width as f32,
         cy: 0.5 * height as f32,
-        world_to_camera: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+        world_to_camera: [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
     }
 }
 
-fn push(s: &mut Splats, mean: [f32; 3], scale: [f32; 3], quat: [f32; 4], opacity: f32, rgb: [f32; 3], rng: &mut Rng, sh_noise: f32) {
+fn push(
+    s: &mut Splats,
+    mean: [f32; 3],
+    scale: [f32; 3],
+    quat: [f32; 4],
+    opacity: f32,
+    rgb: [f32; 3],
+    rng: &mut Rng,
+    sh_noise: f32,
+) {
     s.means.extend_from_slice(&mean);
     s.log_scales.extend(scale.iter().map(|v| v.ln()));
     s.quats.extend_from_slice(&quat);
@@ -38,16 +52,36 @@ fn push(s: &mut Splats, mean: [f32; 3], scale: [f32; 3], quat: [f32; 4], opacity
 pub fn random_scene(seed: u64, n: usize, width: u32, height: u32) -> (Splats, Camera) {
     let cam = demo_camera(width, height);
     let mut rng = Rng::new(seed);
-    let mut s = Splats { sh_degree: 3, ..Default::default() };
+    let mut s = Splats {
+        sh_degree: 3,
+        ..Default::default()
+    };
     let (tx, ty) = (0.5 * width as f32 / cam.fx, 0.5 * height as f32 / cam.fy);
     for _ in 0..n {
         let z = rng.range(2.0, 10.0);
-        let mean = [rng.range(-1.1, 1.1) * tx * z, rng.range(-1.1, 1.1) * ty * z, z];
+        let mean = [
+            rng.range(-1.1, 1.1) * tx * z,
+            rng.range(-1.1, 1.1) * ty * z,
+            z,
+        ];
         let base = 0.004 * z * (rng.normal() * 0.6).exp();
-        let scale = [base * rng.range(0.3, 1.5), base * rng.range(0.3, 1.5), base * rng.range(0.3, 1.5)];
+        let scale = [
+            base * rng.range(0.3, 1.5),
+            base * rng.range(0.3, 1.5),
+            base * rng.range(0.3, 1.5),
+        ];
         let q = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
         let rgb = [rng.uniform(), rng.uniform(), rng.uniform()];
-        push(&mut s, mean, scale, q, rng.range(0.05, 0.95), rgb, &mut rng, 0.1);
+        push(
+            &mut s,
+            mean,
+            scale,
+            q,
+            rng.range(0.05, 0.95),
+            rgb,
+            &mut rng,
+            0.1,
+        );
     }
     (s, cam)
 }
@@ -55,21 +89,41 @@ pub fn random_scene(seed: u64, n: usize, width: u32, height: u32) -> (Splats, Ca
 /// The demo scene of `gsd render` without `--ply`: coloured blobs in front of a backdrop.
 pub fn demo_scene() -> Splats {
     let mut rng = Rng::new(7);
-    let mut s = Splats { sh_degree: 3, ..Default::default() };
+    let mut s = Splats {
+        sh_degree: 3,
+        ..Default::default()
+    };
     let id = [1.0, 0.0, 0.0, 0.0];
     // backdrop: a grid of flat discs at z = 6
     for iy in -8..=8 {
         for ix in -12..=12 {
             let t = ((ix + iy) as f32 * 0.35).sin() * 0.5 + 0.5;
             let rgb = [0.2 + 0.6 * t, 0.25, 0.8 - 0.5 * t];
-            push(&mut s, [ix as f32 * 0.3, iy as f32 * 0.3, 6.0], [0.2, 0.2, 0.01], id, 0.9, rgb, &mut rng, 0.0);
+            push(
+                &mut s,
+                [ix as f32 * 0.3, iy as f32 * 0.3, 6.0],
+                [0.2, 0.2, 0.01],
+                id,
+                0.9,
+                rgb,
+                &mut rng,
+                0.0,
+            );
         }
     }
     // three ellipsoids
-    let blobs = [([-1.0, 0.3, 3.5], [1.0, 0.2, 0.1]), ([0.0, -0.3, 3.0], [0.1, 0.9, 0.2]), ([1.0, 0.3, 3.5], [0.2, 0.3, 1.0])];
+    let blobs = [
+        ([-1.0, 0.3, 3.5], [1.0, 0.2, 0.1]),
+        ([0.0, -0.3, 3.0], [0.1, 0.9, 0.2]),
+        ([1.0, 0.3, 3.5], [0.2, 0.3, 1.0]),
+    ];
     for (c, rgb) in blobs {
         for _ in 0..300 {
-            let m = [c[0] + 0.3 * rng.normal(), c[1] + 0.3 * rng.normal(), c[2] + 0.3 * rng.normal()];
+            let m = [
+                c[0] + 0.3 * rng.normal(),
+                c[1] + 0.3 * rng.normal(),
+                c[2] + 0.3 * rng.normal(),
+            ];
             let q = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
             push(&mut s, m, [0.06, 0.04, 0.03], q, 0.7, rgb, &mut rng, 0.05);
         }

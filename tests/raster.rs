@@ -1,0 +1,268 @@
+//! GPU rasterizer against independent references: gsplat CUDA fixtures, the f64 CPU renderer,
+//! and finite differences of the f64 forward.
+
+mod common;
+
+use common::{load_gsplat_case, max_abs_err, random_scene, rel_err, to_f64};
+use gsd::gpu::Gpu;
+use gsd::render::raster::{new_stats, Frame, GpuGrads, GpuSplats, Rasterizer};
+use gsd::render::reference::{fd_gradients, render_f64, RefParams};
+use gsd::render::{Camera, RenderSettings};
+use gsd::splat::Splats;
+
+fn gpu() -> Gpu {
+    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
+}
+
+struct Run {
+    img: Vec<f32>,
+    depth: Vec<f32>,
+    grads: Option<(Splats, Vec<f32>)>,
+}
+
+/// Forward, and backward when upstream gradients are given ([H*W*4], [H*W]).
+fn run(
+    gpu: &Gpu,
+    splats: &Splats,
+    cam: &Camera,
+    s: &RenderSettings,
+    v: Option<(&[f32], &[f32])>,
+) -> Run {
+    let r = Rasterizer::new(gpu);
+    let gs = GpuSplats::upload(gpu, splats).unwrap();
+    let f: Frame = r.forward(gpu, &gs, cam, s).unwrap();
+    let px = (cam.width * cam.height) as usize;
+    let img = gpu.read(&f.img, 4 * px);
+    let depth = gpu.read(&f.depth, px);
+    let grads = v.map(|(v_img, v_depth)| {
+        let vi = gpu.buffer_from("v_img", v_img);
+        let vd = gpu.buffer_from("v_depth", v_depth);
+        let g = GpuGrads::new(gpu, &gs);
+        let stats = new_stats(gpu, gs.n);
+        r.backward(gpu, &gs, &f, &vi, &vd, &g, &stats);
+        (g.download(gpu, &gs), gpu.read(&g.proj2d, 5 * splats.len()))
+    });
+    Run { img, depth, grads }
+}
+
+fn column(v: &[f32], stride: usize, cols: std::ops::Range<usize>) -> Vec<f32> {
+    v.chunks_exact(stride)
+        .flat_map(|c| c[cols.clone()].to_vec())
+        .collect()
+}
+
+fn check_rel(name: &str, ours: &[f32], reference: &[f32], tol: f64) {
+    let e = rel_err(&to_f64(ours), &to_f64(reference));
+    println!("{name}: rel err {e:.2e}");
+    assert!(e <= tol, "{name}: relative error {e:.3e} > {tol:.0e}");
+}
+
+#[test]
+fn matches_gsplat_fixtures() {
+    let gpu = gpu();
+    for name in ["tiny_case", "basic_case"] {
+        let Some(case) = load_gsplat_case(name) else {
+            return;
+        };
+        let s = RenderSettings {
+            detach_view_dir: true,
+            ..Default::default()
+        };
+        let zero_depth = vec![0.0; (case.cam.width * case.cam.height) as usize];
+        let out = run(
+            &gpu,
+            &case.splats,
+            &case.cam,
+            &s,
+            Some((&case.v_out_img, &zero_depth)),
+        );
+        let e = max_abs_err(&to_f64(&out.img), &to_f64(&case.out_img));
+        println!("{name}: image max abs err {e:.2e}");
+        assert!(e <= 1e-4, "{name}: image error {e}");
+        let (g, proj2d) = out.grads.unwrap();
+        check_rel(
+            &format!("{name} v_xy"),
+            &column(&proj2d, 5, 0..2),
+            &case.v_xy,
+            1e-3,
+        );
+        check_rel(
+            &format!("{name} v_conics"),
+            &column(&proj2d, 5, 2..5),
+            &case.v_conics,
+            1e-3,
+        );
+        check_rel(&format!("{name} v_coeffs"), &g.sh, &case.v_coeffs, 1e-3);
+        check_rel(
+            &format!("{name} v_opacities"),
+            &g.opacities,
+            &case.v_opacities,
+            1e-3,
+        );
+        check_rel(
+            &format!("{name} v_scales"),
+            &g.log_scales,
+            &case.v_scales,
+            1e-3,
+        );
+        check_rel(&format!("{name} v_quats"), &g.quats, &case.v_quats, 1e-3);
+        check_rel(&format!("{name} v_means"), &g.means, &case.v_means, 1e-3);
+    }
+}
+
+#[test]
+fn forward_matches_f64_reference_on_awkward_scenes() {
+    let gpu = gpu();
+    for (seed, n, w, h, deg) in [
+        (1u64, 300usize, 128u32, 96u32, 3u32),
+        (2, 500, 77, 53, 2),
+        (3, 200, 40, 33, 0),
+    ] {
+        let (splats, cam) = random_scene(seed, n, w, h);
+        let s = RenderSettings {
+            sh_degree: deg,
+            background: [0.2, 0.5, 0.9],
+            ..Default::default()
+        };
+        let out = run(&gpu, &splats, &cam, &s, None);
+        let r = render_f64(&splats, &cam, &s);
+        let rgb = column(&out.img, 4, 0..3);
+        let alpha = column(&out.img, 4, 3..4);
+        let e_rgb = max_abs_err(&to_f64(&rgb), &r.rgb);
+        let e_a = max_abs_err(&to_f64(&alpha), &r.alpha);
+        // depth is Σw·z with z up to ~10: compare relative to the depth scale
+        let e_d = max_abs_err(&to_f64(&out.depth), &r.depth) / 10.0;
+        println!("seed {seed}: rgb {e_rgb:.2e} alpha {e_a:.2e} depth/10 {e_d:.2e}");
+        assert!(
+            e_rgb <= 1e-4 && e_a <= 1e-4 && e_d <= 1e-4,
+            "seed {seed}: forward mismatch"
+        );
+    }
+}
+
+/// Random upstream gradients for rgb, alpha and depth (a fixed linear loss).
+fn upstream(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let mut rng = common::Rng::new(seed);
+    let rgb = (0..3 * n).map(|_| rng.range(-1.0, 1.0) as f64).collect();
+    let a = (0..n).map(|_| rng.range(-1.0, 1.0) as f64).collect();
+    let d = (0..n).map(|_| 0.1 * rng.range(-1.0, 1.0) as f64).collect();
+    (rgb, a, d)
+}
+
+fn pack_img(rgb: &[f64], a: &[f64]) -> Vec<f32> {
+    rgb.chunks_exact(3)
+        .zip(a)
+        .flat_map(|(c, a)| [c[0] as f32, c[1] as f32, c[2] as f32, *a as f32])
+        .collect()
+}
+
+fn fd_check(splats: &Splats, cam: &Camera, s: &RenderSettings, tol: f64) {
+    let gpu = gpu();
+    let px = (cam.width * cam.height) as usize;
+    let (v_rgb, v_a, v_d) = upstream(px, 99);
+    let v_img = pack_img(&v_rgb, &v_a);
+    let v_depth: Vec<f32> = v_d.iter().map(|v| *v as f32).collect();
+    let out = run(&gpu, splats, cam, s, Some((&v_img, &v_depth)));
+    let (g, _) = out.grads.unwrap();
+    let fd = fd_gradients(
+        &RefParams::from_splats(splats),
+        cam,
+        s,
+        &v_rgb,
+        &v_a,
+        &v_d,
+        1e-5,
+    );
+    for (name, ours, reference) in [
+        ("means", &g.means, &fd.means),
+        ("log_scales", &g.log_scales, &fd.log_scales),
+        ("quats", &g.quats, &fd.quats),
+        ("opacities", &g.opacities, &fd.opacities),
+        ("sh", &g.sh, &fd.sh),
+    ] {
+        let e = rel_err(&to_f64(ours), reference);
+        println!("fd {name}: rel err {e:.2e}");
+        assert!(
+            e <= tol,
+            "{name}: gradient rel err {e:.3e} > {tol:.0e} vs finite differences"
+        );
+    }
+}
+
+/// A small well-conditioned scene: every parameter matters, nothing sits on a culling edge.
+fn smooth_scene(seed: u64, n: usize, opacity_hi: f32) -> (Splats, Camera) {
+    let (mut s, cam) = gsd::splat::demo::random_scene(seed, n, 48, 40);
+    let mut rng = gsd::rng::Rng::new(seed + 1);
+    for i in 0..n {
+        // bigger footprints than the bench scenes so that pixels see several Gaussians
+        for c in 0..3 {
+            s.log_scales[3 * i + c] += 1.6;
+        }
+        let o = rng.range(0.2, opacity_hi);
+        s.opacities[i] = (o / (1.0 - o)).ln();
+    }
+    (s, cam)
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    let (s, cam) = smooth_scene(5, 40, 0.9);
+    fd_check(
+        &s,
+        &cam,
+        &RenderSettings {
+            background: [0.3, 0.1, 0.6],
+            ..Default::default()
+        },
+        1e-4,
+    );
+}
+
+#[test]
+fn gradients_match_finite_differences_detached_and_low_degree() {
+    let (s, cam) = smooth_scene(6, 30, 0.9);
+    fd_check(
+        &s,
+        &cam,
+        &RenderSettings {
+            detach_view_dir: true,
+            sh_degree: 1,
+            ..Default::default()
+        },
+        1e-4,
+    );
+}
+
+#[test]
+fn gradients_match_finite_differences_with_saturated_alpha() {
+    // opacities up to 0.999: α clamps at 0.99 and pixels terminate early
+    let (s, cam) = smooth_scene(7, 40, 0.999);
+    fd_check(&s, &cam, &RenderSettings::default(), 1e-4);
+}
+
+#[test]
+fn gradients_are_bit_identical_across_runs_100k() {
+    let gpu = gpu();
+    let (splats, cam) = gsd::splat::demo::random_scene(11, 100_000, 504, 378);
+    let px = (cam.width * cam.height) as usize;
+    let (v_rgb, v_a, v_d) = upstream(px, 3);
+    let v_img = pack_img(&v_rgb, &v_a);
+    let v_depth: Vec<f32> = v_d.iter().map(|v| *v as f32).collect();
+    let s = RenderSettings::default();
+    let a = run(&gpu, &splats, &cam, &s, Some((&v_img, &v_depth)));
+    let b = run(&gpu, &splats, &cam, &s, Some((&v_img, &v_depth)));
+    let (ga, _) = a.grads.unwrap();
+    let (gb, _) = b.grads.unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    assert_eq!(bits(&a.img), bits(&b.img), "images differ");
+    for (name, x, y) in [
+        ("means", &ga.means, &gb.means),
+        ("log_scales", &ga.log_scales, &gb.log_scales),
+        ("quats", &ga.quats, &gb.quats),
+        ("opacities", &ga.opacities, &gb.opacities),
+        ("sh", &ga.sh, &gb.sh),
+    ] {
+        assert!(x.iter().any(|v| *v != 0.0), "{name}: all-zero gradient");
+        assert_eq!(bits(x), bits(y), "{name}: gradients differ between runs");
+    }
+}
