@@ -186,13 +186,45 @@ fn slice(buf: &Buffer, offset: u64, size: u64) -> BindingResource<'_> {
 
 pub struct Rasterizer {
     sort: RadixSort,
+    profile: Option<std::sync::Mutex<Profile>>,
+}
+
+/// Wall time per pass, measured by submitting and waiting after each one (profiling only:
+/// it serialises the GPU).
+#[derive(Default)]
+struct Profile {
+    last: Option<std::time::Instant>,
+    passes: Vec<(&'static str, f64)>,
 }
 
 impl Rasterizer {
     pub fn new(gpu: &Gpu) -> Rasterizer {
-        Rasterizer {
-            sort: RadixSort::new(gpu),
+        Rasterizer { sort: RadixSort::new(gpu), profile: None }
+    }
+
+    /// A rasterizer that records the time of every pass (see [`Rasterizer::take_profile`]).
+    pub fn with_profiling(gpu: &Gpu) -> Rasterizer {
+        Rasterizer { sort: RadixSort::new(gpu), profile: Some(Default::default()) }
+    }
+
+    /// (pass, milliseconds) since the last call, in execution order.
+    pub fn take_profile(&self) -> Vec<(&'static str, f64)> {
+        self.profile.as_ref().map(|p| std::mem::take(&mut p.lock().unwrap().passes)).unwrap_or_default()
+    }
+
+    fn mark(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, pass: &'static str) {
+        let Some(p) = &self.profile else { return };
+        let e = std::mem::replace(enc, gpu.device.create_command_encoder(&Default::default()));
+        gpu.queue.submit(Some(e.finish()));
+        gpu.wait();
+        let now = std::time::Instant::now();
+        let mut p = p.lock().unwrap();
+        if pass != "start" {
+            if let Some(t) = p.last {
+                p.passes.push((pass, (now - t).as_secs_f64() * 1e3));
+            }
         }
+        p.last = Some(now);
     }
 
     fn params(
@@ -286,6 +318,7 @@ impl Rasterizer {
         );
 
         let mut enc = gpu.device.create_command_encoder(&Default::default());
+        self.mark(gpu, &mut enc, "start");
         let k3 = 12 * splats.coeffs() as u64;
         for (&(off, cnt), pb) in chunks.iter().zip(&params) {
             let (o, c) = (off as u64, cnt as u64);
@@ -308,8 +341,10 @@ impl Rasterizer {
                 cnt.div_ceil(256),
             );
         }
+        self.mark(gpu, &mut enc, "project");
         self.sort
             .sort(gpu, &mut enc, &depth_keys, &depth_vals, splats.n, 32);
+        self.mark(gpu, &mut enc, "depth_sort");
         let groups = splats.n.div_ceil(256);
         dispatch(
             gpu,
@@ -326,9 +361,12 @@ impl Rasterizer {
         );
         self.sort
             .exclusive_scan(gpu, &mut enc, &counts_sorted, &offsets, splats.n);
+        self.mark(gpu, &mut enc, "count_scan");
         gpu.queue.submit(Some(enc.finish()));
         // The one read-back per frame: the intersection count sizes the next buffers.
         let m = gpu.read_at::<u32>(&offsets, n as usize, 1)[0];
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        self.mark(gpu, &mut enc, "readback");
         gpu.check_binding("the intersection list", 4 * m as u64)?;
         gpu.check_binding("the per-intersection gradients", 4 * NQ * m as u64)?;
 
@@ -342,8 +380,6 @@ impl Rasterizer {
         let depth = gpu.buffer("depth", 4 * pixels);
         let final_t = gpu.buffer("final_t", 4 * pixels);
         let last = gpu.buffer("last", 4 * pixels);
-
-        let mut enc = gpu.device.create_command_encoder(&Default::default());
         if m > 0 {
             dispatch(
                 gpu,
@@ -361,9 +397,11 @@ impl Rasterizer {
                 ],
                 groups,
             );
+            self.mark(gpu, &mut enc, "emit");
             let tile_bits = 32 - (tiles.max(2) - 1).leading_zeros();
             self.sort
                 .sort(gpu, &mut enc, &isect_keys, &isect_vals, m, tile_bits);
+            self.mark(gpu, &mut enc, "tile_sort");
             dispatch(
                 gpu,
                 &mut enc,
@@ -375,6 +413,7 @@ impl Rasterizer {
                 ],
                 m.div_ceil(256),
             );
+            self.mark(gpu, &mut enc, "tile_ranges");
         }
         dispatch(
             gpu,
@@ -393,6 +432,7 @@ impl Rasterizer {
             ],
             tiles,
         );
+        self.mark(gpu, &mut enc, "rasterize");
         gpu.queue.submit(Some(enc.finish()));
         Ok(Frame {
             width: w,
@@ -440,6 +480,7 @@ impl Rasterizer {
             "project_backward",
         );
         let mut enc = gpu.device.create_command_encoder(&Default::default());
+        self.mark(gpu, &mut enc, "start");
         if m > 0 {
             dispatch(
                 gpu,
@@ -460,6 +501,7 @@ impl Rasterizer {
                 tiles,
             );
         }
+        self.mark(gpu, &mut enc, "rasterize_backward");
         let k3 = 12 * splats.coeffs() as u64;
         for (&(off, cnt), pb) in Self::chunks(gpu, splats).iter().zip(&frame.params) {
             let (o, c) = (off as u64, cnt as u64);
@@ -488,6 +530,7 @@ impl Rasterizer {
                 cnt.div_ceil(256),
             );
         }
+        self.mark(gpu, &mut enc, "project_backward");
         gpu.queue.submit(Some(enc.finish()));
     }
 }
