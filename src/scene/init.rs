@@ -406,7 +406,7 @@ fn find_subslice(hay: &[u8], needle: &[u8]) -> Option<usize> {
 
 fn ascii_rows(body: &[u8], count: usize, nprops: usize) -> Result<Vec<Vec<f64>>> {
     let text = std::str::from_utf8(body).context("body is not text")?;
-    let mut rows = Vec::with_capacity(count.min(1 << 24));
+    let mut rows = Vec::with_capacity(count.min(text.len() / 2));
     for (i, line) in text
         .lines()
         .filter(|l| !l.trim().is_empty())
