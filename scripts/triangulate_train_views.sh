@@ -62,7 +62,9 @@ assert len(names) == len(poses), "%d images but %d poses" % (len(names), len(pos
 test = [i for i in range(len(names)) if i % 8 == 0]
 rest = [i for i in range(len(names)) if i % 8 != 0]
 assert 0 < n <= len(rest), "N must be 1..%d" % len(rest)
-pos = [0] if n == 1 else [round(k * (len(rest) - 1) / (n - 1)) for k in range(n)]  # round-half-even like numpy
+# numpy's linspace (i * step) and round-half-to-even, as gsd computes it.
+step = 0.0 if n == 1 else (len(rest) - 1) / (n - 1)
+pos = [round(k * step) for k in range(n)]
 train = [rest[p] for p in pos]
 
 def image_size(path):

@@ -289,3 +289,18 @@ fn fern_cameras_bin_reads() {
     assert_eq!(cams[0].model, "SIMPLE_RADIAL");
     assert_eq!((cams[0].width, cams[0].height), (4032, 3024));
 }
+
+#[test]
+fn jpg_images_are_listed_and_read() {
+    // Mip-NeRF360 ships upper-case .JPG files.
+    let dir = tempdir("colmap_jpg");
+    let img = image::RgbImage::from_pixel(16, 8, image::Rgb([200, 100, 50]));
+    img.save(dir.join("DSC0001.JPG")).unwrap();
+    img.save(dir.join("DSC0000.jpg")).unwrap();
+    let files = scene::image_io::list_images(&dir).unwrap();
+    assert_eq!(files.len(), 2);
+    assert!(files[0].ends_with("DSC0000.jpg"));
+    let got = scene::image_io::read_rgb(&files[1]).unwrap();
+    assert_eq!((got.width, got.height), (16, 8));
+    assert!((got.data[0] - 200.0 / 255.0).abs() < 0.03);
+}

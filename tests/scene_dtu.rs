@@ -204,3 +204,39 @@ fn dtu_mask_of_wrong_size_is_an_error() {
     let msg = format!("{:#}", scene::dtu::load(&dir, 4).unwrap_err());
     assert!(msg.contains("mask/001.png") && msg.contains("5x5"), "{msg}");
 }
+
+/// np.savez_compressed writes deflated entries: build one by hand.
+#[test]
+fn deflated_npz_entry_reads() {
+    let data = write_npy_f64(&[2, 2], &[1.0, 2.0, 3.0, 4.0]);
+    let comp = miniz_oxide::deflate::compress_to_vec(&data, 6);
+    let name = b"world_mat_0.npy";
+    let mut z = Vec::new();
+    z.extend_from_slice(&0x0403_4b50u32.to_le_bytes());
+    z.extend_from_slice(&[20, 0, 0, 0, 8, 0, 0, 0, 0, 0]);
+    z.extend_from_slice(&0u32.to_le_bytes()); // crc (not checked)
+    z.extend_from_slice(&(comp.len() as u32).to_le_bytes());
+    z.extend_from_slice(&(data.len() as u32).to_le_bytes());
+    z.extend_from_slice(&(name.len() as u16).to_le_bytes());
+    z.extend_from_slice(&0u16.to_le_bytes());
+    z.extend_from_slice(name);
+    z.extend_from_slice(&comp);
+    let cd = z.len() as u32;
+    z.extend_from_slice(&0x0201_4b50u32.to_le_bytes());
+    z.extend_from_slice(&[20, 0, 20, 0, 0, 0, 8, 0, 0, 0, 0, 0]);
+    z.extend_from_slice(&0u32.to_le_bytes());
+    z.extend_from_slice(&(comp.len() as u32).to_le_bytes());
+    z.extend_from_slice(&(data.len() as u32).to_le_bytes());
+    z.extend_from_slice(&(name.len() as u16).to_le_bytes());
+    z.extend_from_slice(&[0; 12]);
+    z.extend_from_slice(&0u32.to_le_bytes());
+    z.extend_from_slice(name);
+    let cd_len = z.len() as u32 - cd;
+    z.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
+    z.extend_from_slice(&[0, 0, 0, 0, 1, 0, 1, 0]);
+    z.extend_from_slice(&cd_len.to_le_bytes());
+    z.extend_from_slice(&cd.to_le_bytes());
+    z.extend_from_slice(&0u16.to_le_bytes());
+    let arrays = npy::parse_npz(&z).unwrap();
+    assert_eq!(arrays["world_mat_0"].data, vec![1.0, 2.0, 3.0, 4.0]);
+}

@@ -22,7 +22,10 @@ pub const NUM_IDS: usize = 49;
 /// Decomposes a 3×4 P = K [R | t] into (K, R, t), with K upper triangular,
 /// positive diagonal, K[2][2] = 1 and det R = +1 (an RQ decomposition by
 /// Gram–Schmidt from the last row up).
-pub fn decompose_projection(p: [[f64; 4]; 3]) -> Result<([[f64; 3]; 3], [[f64; 3]; 3], [f64; 3])> {
+/// (K, R, t) of a decomposed projection matrix.
+pub type Krt = ([[f64; 3]; 3], [[f64; 3]; 3], [f64; 3]);
+
+pub fn decompose_projection(p: [[f64; 4]; 3]) -> Result<Krt> {
     let m = [0, 1, 2].map(|i| [p[i][0], p[i][1], p[i][2]]);
     let det = det3(m);
     ensure!(

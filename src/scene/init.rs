@@ -314,7 +314,7 @@ fn build_rec(pts: &[[f32; 3]], idx: &mut [u32], depth: usize) {
 
 /// Keeps `best` sorted ascending by distance.
 fn insert(best: &mut [(f32, u32); 3], cand: (f32, u32)) {
-    if !(cand.0 < best[2].0) {
+    if cand.0.is_nan() || cand.0 >= best[2].0 {
         return;
     }
     best[2] = cand;

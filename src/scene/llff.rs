@@ -77,7 +77,7 @@ pub fn pick_image_dir(dir: &Path, factor: u32) -> Result<(PathBuf, u32, Option<S
     }
     for k in 1..factor {
         let src = folder_for(dir, k);
-        if factor % k == 0 && src.is_dir() {
+        if factor.is_multiple_of(k) && src.is_dir() {
             let note = format!(
                 "{} is missing: downsampling {} by {}",
                 wanted.display(),

@@ -130,7 +130,7 @@ fn blender_split(scene: &Scene, views: ViewCount) -> Result<(Vec<usize>, Vec<usi
     let train_all = of(Subset::Train);
     let test: Vec<usize> = of(Subset::Test)
         .into_iter()
-        .filter(|&i| scene.views[i].id % 8 == 0)
+        .filter(|&i| scene.views[i].id.is_multiple_of(8))
         .collect();
     let train = match views {
         ViewCount::All => train_all,
