@@ -73,6 +73,10 @@ fn split_rounding_matches_numpy() {
     let (train, test) = scene::split::llff_split(20, ViewCount::Few(9)).unwrap();
     assert_eq!(test, vec![0, 8, 16]);
     assert_eq!(train, vec![1, 3, 5, 7, 10, 12, 14, 17, 19]);
+    assert!(scene::split::linspace_indices(0, 3).is_empty());
+    assert!("0".parse::<ViewCount>().is_err());
+    assert_eq!("all".parse::<ViewCount>().unwrap(), ViewCount::All);
+    assert_eq!("6".parse::<ViewCount>().unwrap(), ViewCount::Few(6));
 }
 
 /// The axis conversion is right when the SfM points (same world frame)

@@ -41,6 +41,7 @@ pub struct Split {
 pub const BLENDER_TRAIN_IDS: [usize; 8] = [26, 86, 2, 55, 75, 93, 16, 73];
 
 pub fn make_split(scene: &Scene, views: ViewCount) -> Result<Split> {
+    ensure!(views != ViewCount::Few(0), "--views must be at least 1");
     let (train, test) = match scene.format {
         SceneFormat::Dtu => dtu_split(scene, views)?,
         SceneFormat::Blender if scene.views.iter().any(|v| v.subset == Subset::Train) => {
@@ -79,6 +80,9 @@ pub fn llff_split(count: usize, views: ViewCount) -> Result<(Vec<usize>, Vec<usi
 
 /// round(linspace(0, r−1, n)) with numpy's round-half-to-even.
 pub fn linspace_indices(r: usize, n: usize) -> Vec<usize> {
+    if n == 0 || r == 0 {
+        return Vec::new();
+    }
     if n == 1 {
         return vec![0];
     }
