@@ -29,7 +29,7 @@ impl std::str::FromStr for ViewCount {
 pub struct Split {
     pub train: Vec<usize>,
     pub test: Vec<usize>,
-    /// "3 views", "all", … (used in cache file names and reports).
+    /// "3 views" or "all" (for reports; the SfM cache is keyed by train.len()).
     pub label: String,
 }
 
