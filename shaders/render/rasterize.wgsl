@@ -24,8 +24,7 @@ fn splat_alpha(xy: vec2<f32>, conic: vec3<f32>, opac: f32, pc: vec2<f32>) -> vec
     let sigma = 0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) + conic.y * d.x * d.y;
     let vis = exp(-sigma);
     let alpha = min(ALPHA_MAX, opac * vis);
-    if (sigma < 0.0 || alpha < ALPHA_MIN) { return vec2<f32>(0.0, vis); }
-    return vec2<f32>(alpha, vis);
+    return vec2<f32>(select(alpha, 0.0, sigma < 0.0 || alpha < ALPHA_MIN), vis);
 }
 
 const BATCH: u32 = 256u;
@@ -74,22 +73,23 @@ fn rasterize_forward(
         }
         workgroupBarrier();
         let cnt = min(BATCH, end - bs);
-        for (var j = 0u; j < cnt && !done; j++) {
-            let xyzo = s_xyzo[j];
-            let av = splat_alpha(xyzo.xy, s_conic[j].xyz, xyzo.w, pc);
-            let alpha = av.x;
-            if (alpha == 0.0) { continue; }
-            let next_t = T * (1.0 - alpha);
-            if (next_t <= T_MIN) {
-                done = true;
-                atomicAdd(&s_done, 1u);
-                break;
+        if (!done) {
+            // Branch-free inner loop: on SIMD-style implementations (lavapipe) divergent
+            // continue/break inside this loop cost more than the arithmetic they skip.
+            for (var j = 0u; j < cnt; j++) {
+                let xyzo = s_xyzo[j];
+                let alpha = splat_alpha(xyzo.xy, s_conic[j].xyz, xyzo.w, pc).x;
+                let next_t = T * (1.0 - alpha);
+                let stop = next_t <= T_MIN && !done;
+                let live = alpha > 0.0 && !done && !stop;
+                let w = select(0.0, alpha * T, live);
+                rgb += w * s_color[j].xyz;
+                z += w * xyzo.z;
+                T = select(T, next_t, live);
+                last_k = select(last_k, bs + j + 1u, live);
+                done = done || stop;
             }
-            let w = alpha * T;
-            rgb += w * s_color[j].xyz;
-            z += w * xyzo.z;
-            T = next_t;
-            last_k = bs + j + 1u;
+            if (done) { atomicAdd(&s_done, 1u); }
         }
     }
     if (inside) {
