@@ -1,6 +1,7 @@
 //! gsd: few-shot 3D Gaussian Splatting with Guidance Score Distillation on wgpu.
 pub mod cli;
 pub mod gpu;
+pub mod loss;
 pub mod render;
 pub mod scene;
 pub mod splat;

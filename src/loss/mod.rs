@@ -1,0 +1,241 @@
+//! Photometric losses and image metrics.
+//!
+//! Training (GPU, [`PhotometricLoss`]): L = (1−λ)·L1 + λ·(1 − SSIM), λ = 0.2 by default, where
+//! L1 = mean |pred − target| over H·W·3 and SSIM is the 3DGS definition
+//! (`utils/loss_utils.py::ssim`): an 11-tap Gaussian window with σ = 1.5 applied separably with
+//! zero padding (torch `conv2d(padding=5)`, same-size map), μ/σ²/σxy from the filtered
+//! x, y, x², y², xy (population moments), C1 = 0.01², C2 = 0.03²,
+//! SSIM map = (2μxμy+C1)(2σxy+C2) / ((μx²+μy²+C1)(σx²+σy²+C2)), averaged over every pixel and
+//! the three channels (no crop). The gradient is exact: the map's partials with respect to the
+//! filtered moments are filtered back with the same window. [`ssim::l1_ssim_grad_f64`] is the
+//! CPU f64 reference.
+//!
+//! Evaluation (CPU, f64): [`psnr`] and [`ssim_skimage`] (scikit-image's definition, which
+//! differs from the training one at the borders: reflect padding and a 5-pixel crop).
+
+pub mod ssim;
+
+pub use ssim::{psnr, ssim_3dgs, ssim_skimage};
+
+use crate::gpu::{dispatch, Gpu};
+use anyhow::{ensure, Result};
+use std::sync::Mutex;
+use wgpu::Buffer;
+
+/// The SSIM weight of the 3DGS loss.
+pub const DEFAULT_LAMBDA: f32 = 0.2;
+
+const SSIM_WGSL: &str = include_str!("../../shaders/loss/ssim.wgsl");
+const SHADER: &str = "loss/ssim";
+/// Output tile of the SSIM kernels (16×16 pixels per workgroup).
+const TILE: u32 = 16;
+
+/// The WGSL sources of the loss kernels as compiled, for validation.
+pub fn shader_sources() -> Vec<(&'static str, String)> {
+    vec![(SHADER, SSIM_WGSL.to_string())]
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    dims: [u32; 4],
+    coef: [f32; 4],
+    win: [f32; 12],
+}
+
+/// What one loss evaluation leaves on the GPU.
+pub struct LossOutput {
+    /// [4] f32: total loss, L1, SSIM, 0. Read it with [`read_loss`].
+    pub loss: Buffer,
+    /// [H*W*4] ∂L/∂pred for the rasterizer's image layout (0 in the alpha slot).
+    pub grad: Buffer,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl LossOutput {
+    /// Output buffers for a `width`×`height` image (reusable across steps of that size).
+    pub fn new(gpu: &Gpu, width: u32, height: u32) -> LossOutput {
+        let pixels = width as u64 * height as u64;
+        LossOutput {
+            loss: gpu.buffer("loss", 16),
+            grad: gpu.buffer("loss_grad", 16 * pixels),
+            width,
+            height,
+        }
+    }
+}
+
+/// The loss terms read back for logging.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossValue {
+    /// (1−λ)·l1 + λ·(1 − ssim)
+    pub loss: f32,
+    pub l1: f32,
+    pub ssim: f32,
+}
+
+/// Reads the loss buffer of a [`LossOutput`] (blocking; for logging, not every step).
+pub fn read_loss(gpu: &Gpu, out: &LossOutput) -> LossValue {
+    let v: Vec<f32> = gpu.read(&out.loss, 3);
+    LossValue {
+        loss: v[0],
+        l1: v[1],
+        ssim: v[2],
+    }
+}
+
+/// The fused L1 + SSIM loss and its backward: three dispatches (moments + SSIM map + partials,
+/// transpose blur into the gradient, fixed-order loss reduction). Deterministic: no atomics.
+pub struct PhotometricLoss {
+    forward: wgpu::ComputePipeline,
+    backward: wgpu::ComputePipeline,
+    reduce: wgpu::ComputePipeline,
+    scratch: Mutex<Option<Scratch>>,
+}
+
+/// Intermediate buffers, kept between calls of one size. Reusing them across calls recorded
+/// into one encoder is safe: passes run in order, and each call's backward has read them
+/// before the next call's forward writes them.
+struct Scratch {
+    width: u32,
+    height: u32,
+    partials: Buffer,
+    tile_sums: Buffer,
+}
+
+impl PhotometricLoss {
+    pub fn new(gpu: &Gpu) -> PhotometricLoss {
+        PhotometricLoss {
+            forward: gpu.pipeline(SHADER, SSIM_WGSL, "ssim_forward"),
+            backward: gpu.pipeline(SHADER, SSIM_WGSL, "ssim_backward"),
+            reduce: gpu.pipeline(SHADER, SSIM_WGSL, "loss_reduce"),
+            scratch: Mutex::new(None),
+        }
+    }
+
+    /// Records the loss of `pred` ([H*W*4] rgb+alpha, alpha ignored) against `target`
+    /// ([H*W*3] rgb) and its gradient into new output buffers.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_backward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        pred: &Buffer,
+        target: &Buffer,
+        width: u32,
+        height: u32,
+        lambda: f32,
+    ) -> Result<LossOutput> {
+        let out = LossOutput::new(gpu, width, height);
+        self.forward_backward_into(gpu, enc, pred, target, lambda, &out)?;
+        Ok(out)
+    }
+
+    /// As [`Self::forward_backward`], writing into `out` (sized by [`LossOutput::new`]).
+    pub fn forward_backward_into(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        pred: &Buffer,
+        target: &Buffer,
+        lambda: f32,
+        out: &LossOutput,
+    ) -> Result<()> {
+        let (w, h) = (out.width, out.height);
+        ensure!(w > 0 && h > 0, "loss: empty image {w}x{h}");
+        let pixels = w as u64 * h as u64;
+        ensure!(
+            pred.size() >= 16 * pixels && target.size() >= 12 * pixels,
+            "loss: buffers too small for {w}x{h} (pred {} B, target {} B)",
+            pred.size(),
+            target.size()
+        );
+        gpu.check_binding("the SSIM partials", 36 * pixels)?;
+        gpu.check_binding("the loss gradient", 16 * pixels)?;
+        let tiles_x = w.div_ceil(TILE);
+        let tiles = tiles_x * h.div_ceil(TILE);
+        let params = gpu.uniform("loss_params", &params(w, h, tiles_x, tiles, lambda));
+        let mut scratch = self.scratch.lock().unwrap();
+        if !matches!(&*scratch, Some(s) if s.width == w && s.height == h) {
+            *scratch = Some(Scratch {
+                width: w,
+                height: h,
+                partials: gpu.buffer("ssim_partials", 36 * pixels),
+                tile_sums: gpu.buffer("ssim_tile_sums", 8 * tiles as u64),
+            });
+        }
+        let Scratch {
+            partials,
+            tile_sums,
+            ..
+        } = scratch.as_ref().expect("scratch set above");
+
+        let u = params.as_entire_binding();
+        dispatch(
+            gpu,
+            enc,
+            &self.forward,
+            &[
+                (0, u.clone()),
+                (1, pred.as_entire_binding()),
+                (2, target.as_entire_binding()),
+                (3, partials.as_entire_binding()),
+                (4, tile_sums.as_entire_binding()),
+            ],
+            tiles,
+        );
+        dispatch(
+            gpu,
+            enc,
+            &self.backward,
+            &[
+                (0, u.clone()),
+                (1, pred.as_entire_binding()),
+                (2, target.as_entire_binding()),
+                (5, out.grad.as_entire_binding()),
+                (7, partials.as_entire_binding()),
+            ],
+            tiles,
+        );
+        dispatch(
+            gpu,
+            enc,
+            &self.reduce,
+            &[
+                (0, u),
+                (6, out.loss.as_entire_binding()),
+                (8, tile_sums.as_entire_binding()),
+            ],
+            1,
+        );
+        Ok(())
+    }
+}
+
+fn params(w: u32, h: u32, tiles_x: u32, tiles: u32, lambda: f32) -> Params {
+    let mut win = [0.0f32; 12];
+    for (dst, src) in win.iter_mut().zip(ssim::gaussian_window()) {
+        *dst = src as f32;
+    }
+    Params {
+        dims: [w, h, tiles_x, tiles],
+        coef: [lambda, (1.0 / (3.0 * w as f64 * h as f64)) as f32, 0.0, 0.0],
+        win,
+    }
+}
+
+/// One-shot convenience: records [`PhotometricLoss::forward_backward`] (pipelines are cached in
+/// `gpu`, so building the struct each call is cheap).
+#[allow(clippy::too_many_arguments)]
+pub fn l1_ssim_loss(
+    gpu: &Gpu,
+    enc: &mut wgpu::CommandEncoder,
+    pred: &Buffer,
+    target: &Buffer,
+    width: u32,
+    height: u32,
+    lambda: f32,
+) -> Result<LossOutput> {
+    PhotometricLoss::new(gpu).forward_backward(gpu, enc, pred, target, width, height, lambda)
+}
