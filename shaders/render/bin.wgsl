@@ -15,13 +15,6 @@
 @group(0) @binding(10) var<storage, read> sorted_keys: array<u32>;
 @group(0) @binding(11) var<storage, read_write> ranges: array<u32>;
 
-fn tile_rect(xy: vec2<f32>, r: f32) -> vec4<u32> {
-    let grid = vec2<f32>(f32(P.dims.z), f32(P.dims.w));
-    let lo = clamp(trunc((xy - vec2<f32>(r)) / f32(TILE)), vec2<f32>(0.0), grid);
-    let hi = clamp(trunc((xy + vec2<f32>(r)) / f32(TILE) + vec2<f32>(1.0)), vec2<f32>(0.0), grid);
-    return vec4<u32>(vec2<u32>(lo), vec2<u32>(hi));
-}
-
 @compute @workgroup_size(256)
 fn gather_counts(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -50,7 +43,7 @@ fn emit_intersections(
     if (tiles_hit[g] == 0u) { return; }
     let pr0 = proj[3u * g];
     let pr1 = proj[3u * g + 1u];
-    let rect = tile_rect(pr0.xy, pr1.w);
+    let rect = raster_rect(pr0.xy, pr1.w, pr1.xyz, pr0.w);
     var k = offsets[i];
     for (var ty = rect.y; ty < rect.w; ty++) {
         for (var tx = rect.x; tx < rect.z; tx++) {

@@ -20,9 +20,14 @@ struct Params {
     counts: vec4<u32>,
     // detach view dir, total gaussians, intersections, unused
     flags: vec4<u32>,
+    // gsplat's 16-px tile grid (x, y) that defines which pixels a splat may touch, unused ×2
+    grid16: vec4<u32>,
 }
 
+// gsplat culls per 16×16 tile; we composite on 8×8 tiles (P.dims.zw) and keep gsplat's result
+// exactly by intersecting its 16-px tile rectangle with an opacity-aware bounding box.
 const TILE: u32 = 16u;
+const RTILE: u32 = 8u;
 const ALPHA_MAX: f32 = 0.99;
 const ALPHA_MIN: f32 = 0.00392156862745098; // 1/255
 const T_MIN: f32 = 1e-4;
@@ -91,6 +96,27 @@ fn sh_basis_vjp(degree: u32, d: vec3<f32>, w: array<f32, 16>) -> vec3<f32> {
     g += SH_C3_5 * w[14] * vec3<f32>(2.0 * x * z, -2.0 * y * z, xx - yy);
     g += SH_C3_6 * w[15] * vec3<f32>(3.0 * xx - 3.0 * yy, -6.0 * x * y, 0.0);
     return g;
+}
+
+// 8-px tile rectangle [min, max) of the splat at xy (gsplat radius r, conic, opacity o).
+// gsplat's 16-px rectangle (trunc as gsplat) ∩ the box of pixel centres where α = o·e^(−σ) can
+// reach 1/255 (σ ≤ ln(255·o); with a small margin, so nothing that gsplat composites is lost).
+fn raster_rect(xy: vec2<f32>, r: f32, conic: vec3<f32>, opac: f32) -> vec4<u32> {
+    let g16 = vec2<f32>(f32(P.grid16.x), f32(P.grid16.y));
+    let lo16 = clamp(trunc((xy - vec2<f32>(r)) / f32(TILE)), vec2<f32>(0.0), g16);
+    let hi16 = clamp(trunc((xy + vec2<f32>(r)) / f32(TILE) + vec2<f32>(1.0)), vec2<f32>(0.0), g16);
+    let g8 = vec2<f32>(f32(P.dims.z), f32(P.dims.w));
+    let smax = log(255.0 * opac) * 1.001 + 1e-3;
+    if (!(smax > 0.0)) { return vec4<u32>(0u); }
+    let det = conic.x * conic.z - conic.y * conic.y;
+    // axis extents of {d : ½dᵀΣ⁻¹d ≤ smax} with Σ = conic⁻¹
+    let ext = sqrt(2.0 * smax * max(vec2<f32>(conic.z, conic.x) / det, vec2<f32>(0.0))) * 1.001 + vec2<f32>(0.01);
+    let lo8 = clamp(floor((xy - ext - vec2<f32>(0.5)) / f32(RTILE)), vec2<f32>(0.0), g8);
+    let hi8 = clamp(floor((xy + ext - vec2<f32>(0.5)) / f32(RTILE)) + vec2<f32>(1.0), vec2<f32>(0.0), g8);
+    let lo = max(lo8, 2.0 * lo16);
+    let hi = min(hi8, 2.0 * hi16);
+    if (any(hi <= lo)) { return vec4<u32>(0u); }
+    return vec4<u32>(vec2<u32>(lo), vec2<u32>(hi));
 }
 
 // Linear id of a workgroup in a (possibly 2-D split) dispatch.

@@ -92,14 +92,6 @@ fn persp_jacobian(p: vec3<f32>) -> Persp {
     return out;
 }
 
-// Tile rectangle [min, max) of a splat at xy with radius r, clamped to the grid.
-fn tile_rect(xy: vec2<f32>, r: f32) -> vec4<u32> {
-    let grid = vec2<f32>(f32(P.dims.z), f32(P.dims.w));
-    let lo = clamp(trunc((xy - vec2<f32>(r)) / f32(TILE)), vec2<f32>(0.0), grid);
-    let hi = clamp(trunc((xy + vec2<f32>(r)) / f32(TILE) + vec2<f32>(1.0)), vec2<f32>(0.0), grid);
-    return vec4<u32>(vec2<u32>(lo), vec2<u32>(hi));
-}
-
 fn coeff(i: u32, k: u32) -> vec3<f32> {
     let base = (i * P.counts.w + k) * 3u;
     return vec3<f32>(sh[base], sh[base + 1u], sh[base + 2u]);
@@ -149,7 +141,8 @@ fn project_forward(
     let lambda = mid + sqrt(max(0.1, mid * mid - det));
     let radius = ceil(3.0 * sqrt(lambda));
     let xy = vec2<f32>(P.intr.x * p.x / p.z + P.intr.z, P.intr.y * p.y / p.z + P.intr.w);
-    let rect = tile_rect(xy, radius);
+    let opac = sigmoid(opacities[i]);
+    let rect = raster_rect(xy, radius, conic, opac);
     let area = (rect.z - rect.x) * (rect.w - rect.y);
     if (area == 0u) { return; }
 
@@ -164,7 +157,7 @@ fn project_forward(
 
     tiles_hit[g] = area;
     depth_keys[g] = bitcast<u32>(p.z);
-    proj[3u * g] = vec4<f32>(xy, p.z, sigmoid(opacities[i]));
+    proj[3u * g] = vec4<f32>(xy, p.z, opac);
     proj[3u * g + 1u] = vec4<f32>(conic, radius);
     proj[3u * g + 2u] = vec4<f32>(color, 0.0);
 }

@@ -1,4 +1,5 @@
-// Per-tile front-to-back compositing of the depth-sorted splats, and its backward.
+// Per-tile front-to-back compositing of the depth-sorted splats on 8×8-pixel tiles, and its
+// backward (portable shared-memory reduction; rasterize_subgroup.wgsl has the faster one).
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> proj: array<vec4<f32>>;
@@ -18,7 +19,13 @@
 @group(0) @binding(12) var<storage, read> final_t_in: array<f32>;
 @group(0) @binding(13) var<storage, read> last_in: array<u32>;
 
-// (alpha, e^-σ) of splat (xy, conic, opacity) at pixel centre pc; alpha = 0 when skipped.
+const NPIX: u32 = 64u; // pixels (= threads) per tile
+// Per-intersection partial sums: Σs, Σs·dx², Σs·dx·dy, Σs·dy², Σs·dx, Σs·dy, Σw·∂L/∂rgb (3),
+// Σw·∂L/∂depth, with s = e^−σ·∂L/∂α (0 where α is clamped) and w = α·T. Everything the
+// projection backward needs is linear in these, so per-tile sums simply add up per Gaussian.
+const NQ: u32 = 10u;
+
+// (alpha, e^−σ) of splat (xy, conic, opacity) at pixel centre pc; alpha = 0 when skipped.
 fn splat_alpha(xy: vec2<f32>, conic: vec3<f32>, opac: f32, pc: vec2<f32>) -> vec2<f32> {
     let d = xy - pc;
     let sigma = 0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) + conic.y * d.x * d.y;
@@ -27,55 +34,68 @@ fn splat_alpha(xy: vec2<f32>, conic: vec3<f32>, opac: f32, pc: vec2<f32>) -> vec
     return vec2<f32>(select(alpha, 0.0, sigma < 0.0 || alpha < ALPHA_MIN), vis);
 }
 
-const BATCH: u32 = 256u;
-var<workgroup> s_xyzo: array<vec4<f32>, BATCH>;
-var<workgroup> s_conic: array<vec4<f32>, BATCH>;
-var<workgroup> s_color: array<vec4<f32>, BATCH>;
+struct TileInfo {
+    tile: u32,
+    px: u32,
+    py: u32,
+    inside: bool,
+    start: u32,
+    end: u32,
+}
+
+// Workgroups are 1-D (subgroup builtins require it): thread lid is pixel (lid % 8, lid / 8).
+fn tile_info(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> TileInfo {
+    var t: TileInfo;
+    t.tile = linear_group(wid, nwg);
+    t.px = (t.tile % P.dims.z) * RTILE + lid % RTILE;
+    t.py = (t.tile / P.dims.z) * RTILE + lid / RTILE;
+    t.inside = t.px < P.dims.x && t.py < P.dims.y;
+    t.start = ranges[2u * t.tile];
+    t.end = max(ranges[2u * t.tile + 1u], t.start);
+    return t;
+}
+
+var<workgroup> s_xyzo: array<vec4<f32>, NPIX>;
+var<workgroup> s_conic: array<vec4<f32>, NPIX>;
+var<workgroup> s_color: array<vec4<f32>, NPIX>;
 var<workgroup> s_done: atomic<u32>;
 var<workgroup> s_flag: u32;
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(64)
 fn rasterize_forward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let tile = linear_group(wid, nwg);
-    if (tile >= P.dims.z * P.dims.w) { return; }
-    let px = (tile % P.dims.z) * TILE + lid3.x;
-    let py = (tile / P.dims.z) * TILE + lid3.y;
-    let inside = px < P.dims.x && py < P.dims.y;
-    let pc = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
-    let start = ranges[2u * tile];
-    let end = max(ranges[2u * tile + 1u], start);
+    if (linear_group(wid, nwg) >= P.dims.z * P.dims.w) { return; }
+    let t = tile_info(wid, nwg, lid);
+    let pc = vec2<f32>(f32(t.px) + 0.5, f32(t.py) + 0.5);
 
     if (lid == 0u) { atomicStore(&s_done, 0u); }
     workgroupBarrier();
-    var done = !inside;
+    var done = !t.inside;
     if (done) { atomicAdd(&s_done, 1u); }
 
     var T = 1.0;
     var rgb = vec3<f32>(0.0);
     var z = 0.0;
-    var last_k = start;
-    let nb = (end - start + BATCH - 1u) / BATCH;
+    var last_k = t.start;
+    let nb = (t.end - t.start + NPIX - 1u) / NPIX;
     for (var b = 0u; b < nb; b++) {
         if (lid == 0u) { s_flag = atomicLoad(&s_done); }
-        if (workgroupUniformLoad(&s_flag) == 256u) { break; }
-        let bs = start + b * BATCH;
-        let k = bs + lid;
-        if (k < end) {
-            let g = isect_gauss[isect_vals[k]];
+        if (workgroupUniformLoad(&s_flag) == NPIX) { break; }
+        let bs = t.start + b * NPIX;
+        if (bs + lid < t.end) {
+            let g = isect_gauss[isect_vals[bs + lid]];
             s_xyzo[lid] = proj[3u * g];
             s_conic[lid] = proj[3u * g + 1u];
             s_color[lid] = proj[3u * g + 2u];
         }
         workgroupBarrier();
-        let cnt = min(BATCH, end - bs);
+        let cnt = min(NPIX, t.end - bs);
         if (!done) {
-            // Branch-free inner loop: on SIMD-style implementations (lavapipe) divergent
-            // continue/break inside this loop cost more than the arithmetic they skip.
+            // Branch-free: on SIMD-style implementations (lavapipe) divergent continue/break
+            // in this loop cost more than the arithmetic they would skip.
             for (var j = 0u; j < cnt; j++) {
                 let xyzo = s_xyzo[j];
                 let alpha = splat_alpha(xyzo.xy, s_conic[j].xyz, xyzo.w, pc).x;
@@ -92,8 +112,8 @@ fn rasterize_forward(
             if (done) { atomicAdd(&s_done, 1u); }
         }
     }
-    if (inside) {
-        let pix = py * P.dims.x + px;
+    if (t.inside) {
+        let pix = t.py * P.dims.x + t.px;
         let bg = P.background.xyz;
         out_img[4u * pix] = rgb.x + T * bg.x;
         out_img[4u * pix + 1u] = rgb.y + T * bg.y;
@@ -105,69 +125,94 @@ fn rasterize_forward(
     }
 }
 
-// Backward: 64 threads per tile, 4 pixels each (rows y, y+4, y+8, y+12). Splats are taken
-// back to front in batches of BW; per (splat, thread) the ten sums below are accumulated over the
-// thread's pixels, then reduced over the 64 threads in a fixed order and written to the splat's
-// intersection slot. Fixed-order reduction makes gradients bit-reproducible (no float atomics).
-// Sums per splat: Σs, Σs·dx², Σs·dx·dy, Σs·dy², Σs·dx, Σs·dy, Σw·∂L/∂rgb (3), Σw·∂L/∂depth,
-// with s = e^-σ·∂L/∂α (0 where α is clamped) and w = α·T.
+// Backward state of one pixel, walked back to front: transmittance T, what is composited
+// behind (rgb + alpha with the background, and depth), the upstream gradients.
+struct Pixel {
+    pc: vec2<f32>,
+    T: f32,
+    S: vec4<f32>,
+    Sz: f32,
+    v: vec4<f32>,
+    vz: f32,
+    last: u32,
+}
+
+fn load_pixel(t: TileInfo) -> Pixel {
+    var p: Pixel;
+    p.pc = vec2<f32>(f32(t.px) + 0.5, f32(t.py) + 0.5);
+    p.last = t.start;
+    if (t.inside) {
+        let pix = t.py * P.dims.x + t.px;
+        p.T = final_t_in[pix];
+        p.last = last_in[pix];
+        p.S = p.T * vec4<f32>(P.background.xyz, 0.0);
+        p.v = vec4<f32>(v_img[4u * pix], v_img[4u * pix + 1u], v_img[4u * pix + 2u], v_img[4u * pix + 3u]);
+        p.vz = v_depth[pix];
+    }
+    return p;
+}
+
+// The ten partial sums of one (pixel, splat) pair, updating the pixel's state; zero when the
+// splat was not composited at this pixel (sorted position k at or past the pixel's last).
+struct Contrib {
+    a: vec4<f32>, // s, s·dx², s·dx·dy, s·dy²
+    b: vec2<f32>, // s·dx, s·dy
+    c: vec4<f32>, // w·∂L/∂rgb, w·∂L/∂depth
+}
+
+fn pixel_step(p: ptr<function, Pixel>, k: u32, xyzo: vec4<f32>, conic: vec3<f32>, color: vec3<f32>) -> Contrib {
+    var out: Contrib;
+    let av = splat_alpha(xyzo.xy, conic, xyzo.w, (*p).pc);
+    let alpha = select(0.0, av.x, k < (*p).last);
+    if (alpha == 0.0) { return out; }
+    let ra = 1.0 / (1.0 - alpha);
+    let T = (*p).T * ra;
+    let w = alpha * T;
+    let c = vec4<f32>(color, 1.0);
+    // ∂L/∂α over rgb, alpha (colour 1, background 0) and depth (colour z, background 0)
+    let v_alpha = dot((*p).v, c * T - (*p).S * ra) + (*p).vz * (xyzo.z * T - (*p).Sz * ra);
+    (*p).T = T;
+    (*p).S += w * c;
+    (*p).Sz += w * xyzo.z;
+    let s = select(av.y * v_alpha, 0.0, xyzo.w * av.y > ALPHA_MAX);
+    let d = xyzo.xy - (*p).pc;
+    out.a = s * vec4<f32>(1.0, d.x * d.x, d.x * d.y, d.y * d.y);
+    out.b = s * d;
+    out.c = w * vec4<f32>((*p).v.xyz, (*p).vz);
+    return out;
+}
+
+// Portable backward: per batch of BW splats, each thread writes its pixel's ten sums per splat
+// to workgroup memory, then they are summed over the 64 pixels in a fixed order (no float
+// atomics, so gradients are bit-reproducible).
 const BW: u32 = 8u;
-const NQ: u32 = 10u;
-const NT: u32 = 64u;
 var<workgroup> b_xyzo: array<vec4<f32>, BW>;
 var<workgroup> b_conic: array<vec4<f32>, BW>;
 var<workgroup> b_color: array<vec4<f32>, BW>;
 var<workgroup> b_slot: array<u32, BW>;
-var<workgroup> b_part: array<f32, 5120>; // BW * NQ * NT
+var<workgroup> b_part: array<f32, 5120>; // BW * NQ * NPIX
 var<workgroup> b_max_last: atomic<u32>;
 var<workgroup> b_end: u32;
 
-@compute @workgroup_size(16, 4)
+@compute @workgroup_size(64)
 fn rasterize_backward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let tile = linear_group(wid, nwg);
-    if (tile >= P.dims.z * P.dims.w) { return; }
-    let start = ranges[2u * tile];
-    let end = max(ranges[2u * tile + 1u], start);
-    let px = (tile % P.dims.z) * TILE + lid3.x;
-    let py0 = (tile / P.dims.z) * TILE + lid3.y;
-    let bg = vec4<f32>(P.background.xyz, 0.0);
-
-    if (lid == 0u) { atomicStore(&b_max_last, start); }
+    if (linear_group(wid, nwg) >= P.dims.z * P.dims.w) { return; }
+    let t = tile_info(wid, nwg, lid);
+    if (lid == 0u) { atomicStore(&b_max_last, t.start); }
     workgroupBarrier();
-
-    // per pixel: T, S (what is composited behind, incl. background: rgb, alpha, depth), upstream
-    var T: array<f32, 4>;
-    var S: array<vec4<f32>, 4>;
-    var Sz: array<f32, 4>;
-    var vrgba: array<vec4<f32>, 4>;
-    var vz: array<f32, 4>;
-    var lastp: array<u32, 4>;
-    for (var m = 0u; m < 4u; m++) {
-        let py = py0 + 4u * m;
-        lastp[m] = start;
-        if (px < P.dims.x && py < P.dims.y) {
-            let pix = py * P.dims.x + px;
-            T[m] = final_t_in[pix];
-            lastp[m] = last_in[pix];
-            S[m] = T[m] * bg;
-            Sz[m] = 0.0;
-            vrgba[m] = vec4<f32>(v_img[4u * pix], v_img[4u * pix + 1u], v_img[4u * pix + 2u], v_img[4u * pix + 3u]);
-            vz[m] = v_depth[pix];
-            atomicMax(&b_max_last, lastp[m]);
-        }
-    }
+    var px = load_pixel(t);
+    atomicMax(&b_max_last, px.last);
     workgroupBarrier();
     if (lid == 0u) { b_end = atomicLoad(&b_max_last); }
     let eff_end = workgroupUniformLoad(&b_end);
 
-    let nb = (eff_end - start + BW - 1u) / BW;
+    let nb = (eff_end - t.start + BW - 1u) / BW;
     for (var bi = 0u; bi < nb; bi++) {
-        let bs = start + (nb - 1u - bi) * BW;
+        let bs = t.start + (nb - 1u - bi) * BW;
         let cnt = min(BW, eff_end - bs);
         if (lid < cnt) {
             let slot = isect_vals[bs + lid];
@@ -178,47 +223,25 @@ fn rasterize_backward(
             b_color[lid] = proj[3u * g + 2u];
         }
         workgroupBarrier();
-
-        var acc: array<f32, 80>; // BW * NQ
-        for (var m = 0u; m < 4u; m++) {
-            let pc = vec2<f32>(f32(px) + 0.5, f32(py0 + 4u * m) + 0.5);
-            for (var jj = 0u; jj < cnt; jj++) {
-                let j = cnt - 1u - jj;
-                if (bs + j >= lastp[m]) { continue; }
-                let xyzo = b_xyzo[j];
-                let conic = b_conic[j].xyz;
-                let av = splat_alpha(xyzo.xy, conic, xyzo.w, pc);
-                let alpha = av.x;
-                if (alpha == 0.0) { continue; }
-                let ra = 1.0 / (1.0 - alpha);
-                T[m] = T[m] * ra;
-                let w = alpha * T[m];
-                let c = vec4<f32>(b_color[j].xyz, 1.0);
-                // ∂L/∂α over rgb, alpha (colour 1, background 0) and depth (colour z, background 0)
-                let v_alpha = dot(vrgba[m], c * T[m] - S[m] * ra) + vz[m] * (xyzo.z * T[m] - Sz[m] * ra);
-                S[m] += w * c;
-                Sz[m] += w * xyzo.z;
-                var s = av.y * v_alpha;
-                if (xyzo.w * av.y > ALPHA_MAX) { s = 0.0; }
-                let d = xyzo.xy - pc;
-                let o = j * NQ;
-                acc[o] += s;
-                acc[o + 1u] += s * d.x * d.x;
-                acc[o + 2u] += s * d.x * d.y;
-                acc[o + 3u] += s * d.y * d.y;
-                acc[o + 4u] += s * d.x;
-                acc[o + 5u] += s * d.y;
-                acc[o + 6u] += w * vrgba[m].x;
-                acc[o + 7u] += w * vrgba[m].y;
-                acc[o + 8u] += w * vrgba[m].z;
-                acc[o + 9u] += w * vz[m];
-            }
+        for (var jj = 0u; jj < cnt; jj++) {
+            let j = cnt - 1u - jj;
+            let c = pixel_step(&px, bs + j, b_xyzo[j], b_conic[j].xyz, b_color[j].xyz);
+            let o = j * NQ * NPIX + lid;
+            b_part[o] = c.a.x;
+            b_part[o + NPIX] = c.a.y;
+            b_part[o + 2u * NPIX] = c.a.z;
+            b_part[o + 3u * NPIX] = c.a.w;
+            b_part[o + 4u * NPIX] = c.b.x;
+            b_part[o + 5u * NPIX] = c.b.y;
+            b_part[o + 6u * NPIX] = c.c.x;
+            b_part[o + 7u * NPIX] = c.c.y;
+            b_part[o + 8u * NPIX] = c.c.z;
+            b_part[o + 9u * NPIX] = c.c.w;
         }
-        for (var e = 0u; e < BW * NQ; e++) { b_part[e * NT + lid] = acc[e]; }
         workgroupBarrier();
-        for (var e = lid; e < cnt * NQ; e += NT) {
+        for (var e = lid; e < cnt * NQ; e += NPIX) {
             var sum = 0.0;
-            for (var t = 0u; t < NT; t++) { sum += b_part[e * NT + t]; }
+            for (var i = 0u; i < NPIX; i++) { sum += b_part[e * NPIX + i]; }
             isect_grads[NQ * b_slot[e / NQ] + e % NQ] = sum;
         }
         workgroupBarrier();

@@ -17,6 +17,11 @@ const COMMON: &str = include_str!("../../shaders/render/common.wgsl");
 const PROJECT: &str = include_str!("../../shaders/render/project.wgsl");
 const BIN: &str = include_str!("../../shaders/render/bin.wgsl");
 const RASTERIZE: &str = include_str!("../../shaders/render/rasterize.wgsl");
+const RASTERIZE_SG: &str = include_str!("../../shaders/render/rasterize_subgroup.wgsl");
+
+/// Compositing tile edge (pixels). gsplat's 16-px tiles still decide which pixels a splat may
+/// touch (see `raster_rect` in common.wgsl), so results are gsplat's exactly.
+pub const RTILE: u32 = 8;
 
 /// The WGSL sources of the render kernels as compiled (common prelude + family), for validation.
 pub fn shader_sources() -> Vec<(&'static str, String)> {
@@ -24,6 +29,7 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
         ("render/project", format!("{COMMON}\n{PROJECT}")),
         ("render/bin", format!("{COMMON}\n{BIN}")),
         ("render/rasterize", format!("{COMMON}\n{RASTERIZE}")),
+        ("render/rasterize_subgroup", format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}")),
     ]
 }
 
@@ -41,6 +47,7 @@ struct Params {
     dims: [u32; 4],
     counts: [u32; 4],
     flags: [u32; 4],
+    grid16: [u32; 4],
 }
 
 /// Gaussian parameters on the GPU (same layout as [`Splats`]).
@@ -184,6 +191,12 @@ fn slice(buf: &Buffer, offset: u64, size: u64) -> BindingResource<'_> {
     })
 }
 
+/// The subgroup backward needs subgroups of ≥ 4 lanes (64 pixels → ≤ 16 partial sums).
+/// `GSD_NO_SUBGROUPS=1` forces the portable kernel.
+fn use_subgroups(gpu: &Gpu) -> bool {
+    gpu.info.subgroups && gpu.info.subgroup_min >= 4 && std::env::var_os("GSD_NO_SUBGROUPS").is_none()
+}
+
 pub struct Rasterizer {
     sort: RadixSort,
     profile: Option<std::sync::Mutex<Profile>>,
@@ -236,8 +249,8 @@ impl Rasterizer {
     ) -> Params {
         let m = &cam.world_to_camera;
         let c = cam.center();
-        let tiles_x = cam.width.div_ceil(TILE);
-        let tiles_y = cam.height.div_ceil(TILE);
+        let tiles_x = cam.width.div_ceil(RTILE);
+        let tiles_y = cam.height.div_ceil(RTILE);
         Params {
             rot: [m[0], m[1], m[2]],
             intr: [cam.fx, cam.fy, cam.cx, cam.cy],
@@ -252,6 +265,7 @@ impl Rasterizer {
                 splats.coeffs(),
             ],
             flags: [s.detach_view_dir as u32, splats.n, 0, 0],
+            grid16: [cam.width.div_ceil(TILE), cam.height.div_ceil(TILE), 0, 0],
         }
     }
 
@@ -282,7 +296,7 @@ impl Rasterizer {
         let n = splats.n as u64;
         let (w, h) = (cam.width, cam.height);
         let pixels = w as u64 * h as u64;
-        let tiles = w.div_ceil(TILE) * h.div_ceil(TILE);
+        let tiles = w.div_ceil(RTILE) * h.div_ceil(RTILE);
         gpu.check_binding("the projected Gaussians", 48 * n)?;
         gpu.check_binding("the output image", 16 * pixels)?;
 
@@ -467,13 +481,17 @@ impl Rasterizer {
         stats: &Buffer,
     ) {
         let m = frame.num_intersections as u64;
-        let tiles = frame.width.div_ceil(TILE) * frame.height.div_ceil(TILE);
+        let tiles = frame.width.div_ceil(RTILE) * frame.height.div_ceil(RTILE);
         let isect_grads = gpu.buffer("isect_grads", 4 * NQ * m);
-        let raster = gpu.pipeline(
-            "render/rasterize",
-            &format!("{COMMON}\n{RASTERIZE}"),
-            "rasterize_backward",
-        );
+        let raster = if use_subgroups(gpu) {
+            gpu.pipeline(
+                "render/rasterize_subgroup",
+                &format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
+                "rasterize_backward_subgroup",
+            )
+        } else {
+            gpu.pipeline("render/rasterize", &format!("{COMMON}\n{RASTERIZE}"), "rasterize_backward")
+        };
         let project = gpu.pipeline(
             "render/project",
             &format!("{COMMON}\n{PROJECT}"),
