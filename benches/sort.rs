@@ -68,7 +68,17 @@ fn cpu_ms() -> f64 {
 fn main() {
     let gpu = Gpu::new(None).expect("open a GPU adapter");
     eprintln!("{}", gpu.info.name);
-    let sorter = RadixSort::new(&gpu);
+    // GSD_SORT_SHAPE=digit_bits:items (e.g. 4:64) overrides the adapter's default for tuning.
+    let sorter = match std::env::var("GSD_SORT_SHAPE") {
+        Ok(shape) => {
+            let (d, i) = shape
+                .split_once(':')
+                .expect("GSD_SORT_SHAPE=digit_bits:items");
+            let parse = |x: &str| x.parse().expect("GSD_SORT_SHAPE: integers");
+            RadixSort::with_shape(&gpu, parse(d), parse(i))
+        }
+        Err(_) => RadixSort::new(&gpu),
+    };
     let scan = Scan::new();
     for &n in &[100_000usize, 1_000_000, 4_000_000] {
         let keys = random(n, n as u64);

@@ -95,12 +95,20 @@ fn sort_large_with_duplicates() {
 
 #[test]
 fn sort_block_size_does_not_change_results() {
-    // 8 is what GPUs get from `RadixSort::new`; 1 and 255 are the extremes.
-    for items in [1u32, 8, 255] {
-        let sorter = RadixSort::with_items_per_thread(gpu(), items);
-        for &n in &[300usize, 65537, 200_000] {
-            check_sort(&sorter, n, 13, 40, n as u64 + items as u64);
-            check_sort(&sorter, n, 32, u32::MAX, n as u64 * 3 + items as u64);
+    // (4, 8) is what GPUs get from `RadixSort::new`; the rest are extremes.
+    for (digit_bits, items) in [(4u32, 1u32), (4, 8), (4, 255), (8, 1), (8, 100), (8, 2047)] {
+        let sorter = RadixSort::with_shape(gpu(), digit_bits, items);
+        // One item per thread means tiny blocks and a huge histogram: keep n small there.
+        let sizes: &[usize] = if items == 1 {
+            &[300, 65537]
+        } else {
+            &[300, 65537, 200_000]
+        };
+        for &n in sizes {
+            let seed = n as u64 + items as u64 * 7 + digit_bits as u64;
+            check_sort(&sorter, n, 13, 40, seed);
+            check_sort(&sorter, n, 32, u32::MAX, seed + 1);
+            check_sort(&sorter, n, 8, 200, seed + 2);
         }
     }
 }

@@ -1,4 +1,4 @@
-// Portable LSD radix sort (4-bit digits) and exclusive prefix sum.
+// Portable stable LSD radix sort (4-bit or 8-bit digits) and exclusive prefix sum.
 //
 // No subgroup operations: only workgroup memory and barriers. Barriers are costly on CPU
 // drivers (lavapipe runs a workgroup as one thread and switches between invocation batches at
@@ -10,9 +10,8 @@
 // into a 2-D grid. Workgroups beyond the last block still run (the grid may overshoot) and take
 // part in the barriers, but their item ranges are empty and they write nothing.
 //
-// Keep WG in sync with src/render/sort.rs. Items per thread are uniform parameters rather than
-// constants: with constant trip counts the CPU driver unrolls the item loops into much slower
-// code.
+// Keep WG and WG8 in sync with src/render/sort.rs. Items per thread are uniform parameters, so
+// one compiled shader serves every block shape the host picks.
 
 const WG: u32 = 256u;
 // WG == CHUNK * CHUNK: the workgroup scans split the threads into CHUNK rows of CHUNK.
@@ -144,7 +143,7 @@ fn wg_scan_one(lid: u32, v: u32) -> u32 {
     return sh_rows[0][lid] + sh_chunk[0][lid / CHUNK];
 }
 
-// ---- radix sort ----
+// ---- radix sort, 4-bit digits (GPUs) ----
 
 fn digit_of(key: u32) -> u32 {
     return (key >> sp.shift) & sp.mask;
@@ -250,6 +249,106 @@ fn sort_scatter(
         counters_add(&pre, d);
         keys_out[dst] = k;
         vals_out[dst] = vals_in[i];
+    }
+}
+
+// ---- radix sort, 8-bit digits (CPU adapters) ----
+//
+// Halves the passes of the 4-bit sort. 256 counters per thread do not fit in registers, so
+// each thread owns a column of packed 16-bit counters in workgroup memory; that caps the
+// workgroup at WG8 threads, which suits CPU drivers (one thread per workgroup) but would
+// leave a GPU mostly idle. Blocks are WG8 * items < 65536 (host keeps items <= 2047).
+
+const WG8: u32 = 32u;
+const WORDS8: u32 = 128u;
+
+@group(0) @binding(3) var<storage, read> vals8_in: array<u32>;
+@group(0) @binding(4) var<storage, read_write> keys8_out: array<u32>;
+@group(0) @binding(5) var<storage, read_write> vals8_out: array<u32>;
+
+// sh8[w][t]: thread t's counters for digits 2w (low half) and 2w + 1 (high half).
+var<workgroup> sh8: array<array<u32, WG8>, WORDS8>;
+var<workgroup> sh8_total: array<u32, WORDS8>;
+var<workgroup> sh8_base: array<u32, 256>;
+
+fn thread_range8(block: u32, lid: u32) -> vec2<u32> {
+    let start = min((block * WG8 + lid) * sp.items, sp.n);
+    return vec2<u32>(start, min(start + sp.items, sp.n));
+}
+
+// Leaves each thread's exclusive in-block digit prefix in its column of sh8 and the block's
+// digit totals in sh8_total. Two barriers.
+fn block8_prefix(block: u32, lid: u32) {
+    // A thread only touches its own column until the barrier.
+    for (var w = 0u; w < WORDS8; w++) {
+        sh8[w][lid] = 0u;
+    }
+    let r = thread_range8(block, lid);
+    for (var i = r.x; i < r.y; i++) {
+        let d = digit_of(keys_in[i]);
+        sh8[d >> 1u][lid] += 1u << ((d & 1u) * 16u);
+    }
+    workgroupBarrier();
+    for (var k = 0u; k < WORDS8 / WG8; k++) {
+        let w = k * WG8 + lid;
+        var acc = 0u;
+        for (var t = 0u; t < WG8; t++) {
+            let v = sh8[w][t];
+            sh8[w][t] = acc;
+            acc += v;
+        }
+        sh8_total[w] = acc;
+    }
+    workgroupBarrier();
+}
+
+@compute @workgroup_size(32)
+fn sort8_hist(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let block = block_id(wid, nwg);
+    block8_prefix(block, lid);
+    if block >= sp.nblocks {
+        return;
+    }
+    for (var j = 0u; j < 256u / WG8; j++) {
+        let d = lid * (256u / WG8) + j;
+        hist_out[d * sp.nblocks + block] = (sh8_total[d >> 1u] >> ((d & 1u) * 16u)) & 0xffffu;
+    }
+}
+
+@compute @workgroup_size(32)
+fn sort8_scatter(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let block = block_id(wid, nwg);
+    let valid = block < sp.nblocks;
+    for (var j = 0u; j < 256u / WG8; j++) {
+        let d = lid * (256u / WG8) + j;
+        if valid {
+            sh8_base[d] = digit_offsets[d * sp.nblocks + block];
+        }
+    }
+    // Its barriers also publish sh8_base.
+    block8_prefix(block, lid);
+    if !valid {
+        return;
+    }
+    let r = thread_range8(block, lid);
+    for (var i = r.x; i < r.y; i++) {
+        let k = keys_in[i];
+        let d = digit_of(k);
+        let w = d >> 1u;
+        let s = (d & 1u) * 16u;
+        let p = sh8[w][lid];
+        sh8[w][lid] = p + (1u << s);
+        let dst = sh8_base[d] + ((p >> s) & 0xffffu);
+        keys8_out[dst] = k;
+        vals8_out[dst] = vals8_in[i];
     }
 }
 

@@ -4,8 +4,9 @@
 //! into the caller's command encoder without any CPU synchronisation.
 //!
 //! * [`RadixSort`]: stable LSD radix sort of `(u32 key, u32 value)` pairs by the low `bits`
-//!   bits of the key, 4-bit digits, three steps per digit (block histograms, one exclusive scan,
-//!   stable scatter).
+//!   bits of the key. Per digit: block histograms, one exclusive scan of them, stable scatter
+//!   (5 dispatches). GPUs get 4-bit digits in 256-thread workgroups; CPU adapters (lavapipe)
+//!   8-bit digits in 32-thread workgroups, which halves the passes there.
 //! * [`Scan`] / [`exclusive_scan`]: exclusive prefix sum of `u32`s, reduce-then-scan over
 //!   blocks of `256 * items` elements (4096 on GPUs, 16384 on CPU adapters), recursing on the
 //!   block totals: 3 dispatches per level, two levels cover 16M (GPU) or 268M (CPU) elements.
@@ -21,11 +22,17 @@ use wgpu::util::DeviceExt;
 const SOURCE: &str = include_str!("../../shaders/render/sort.wgsl");
 const SHADER: &str = "render/sort.wgsl";
 
-/// Threads per workgroup (`WG` in the shader).
+/// Threads per workgroup (`WG` in the shader): scan and 4-bit sort kernels.
 const WG: u32 = 256;
-/// Bits per radix digit.
-const DIGIT_BITS: u32 = 4;
-const DIGITS: u32 = 1 << DIGIT_BITS;
+/// Threads per workgroup of the 8-bit sort kernels (`WG8`).
+const WG8: u32 = 32;
+/// Items per thread on CPU adapters: scan, and 8-bit sort. Measured on lavapipe (2 cores):
+/// big blocks amortise the per-workgroup scans and barriers.
+const CPU_SCAN_ITEMS: u32 = 64;
+const CPU_SORT8_ITEMS: u32 = 512;
+/// Items per thread on GPUs (not timed on one): scan, and 4-bit sort.
+const GPU_SCAN_ITEMS: u32 = 16;
+const GPU_SORT4_ITEMS: u32 = 8;
 
 /// A small uniform buffer of `u32` parameters for one dispatch.
 fn params<const N: usize>(gpu: &Gpu, p: [u32; N]) -> wgpu::Buffer {
@@ -113,12 +120,12 @@ impl Level {
     }
 }
 
-/// Items per thread in the scan, for the same reason as [`default_items`].
+/// Items per thread in the scan: long runs on CPU adapters (see [`default_shape`]).
 fn scan_items(gpu: &Gpu) -> u32 {
-    if gpu.info.device_type == "Cpu" {
-        CPU_ITEMS
+    if is_cpu(gpu) {
+        CPU_SCAN_ITEMS
     } else {
-        16
+        GPU_SCAN_ITEMS
     }
 }
 
@@ -208,18 +215,21 @@ pub fn exclusive_scan(
     Scan::new().scan(gpu, enc, input, output, n);
 }
 
-/// Items per thread for `RadixSort::new`. CPU adapters (lavapipe) run a workgroup as one
-/// thread, so big blocks amortise the per-workgroup scan and barriers; GPUs want many
-/// workgroups and short per-thread runs (the runs are read uncoalesced).
-fn default_items(gpu: &Gpu) -> u32 {
-    if gpu.info.device_type == "Cpu" {
-        CPU_ITEMS
+/// Block shape for `RadixSort::new`. CPU adapters (lavapipe) run a workgroup as one thread:
+/// they get 8-bit digits (half the passes) with small, long-running workgroups, which would
+/// starve a GPU. GPUs get 4-bit digits, 256 threads and short per-thread runs (the runs are
+/// read uncoalesced). Timed on lavapipe only.
+fn default_shape(gpu: &Gpu) -> (u32, u32) {
+    if is_cpu(gpu) {
+        (8, CPU_SORT8_ITEMS)
     } else {
-        8
+        (4, GPU_SORT4_ITEMS)
     }
 }
 
-const CPU_ITEMS: u32 = 64;
+fn is_cpu(gpu: &Gpu) -> bool {
+    gpu.info.device_type == "Cpu"
+}
 
 /// Ping-pong partners for the keys and values, the block histograms and their scan.
 #[derive(Default)]
@@ -236,38 +246,73 @@ struct SortScratch {
 pub struct RadixSort {
     scratch: Mutex<SortScratch>,
     scan: Scan,
+    digit_bits: u32,
     items: u32,
 }
 
 impl RadixSort {
-    /// A sorter with the block size suited to the adapter; compiles the kernels up front so
-    /// the first `sort` does not stall on shader compilation.
+    /// A sorter with the digit width and block size suited to the adapter; compiles the
+    /// kernels up front so the first `sort` does not stall on shader compilation.
     pub fn new(gpu: &Gpu) -> Self {
-        Self::with_items_per_thread(gpu, default_items(gpu))
+        let (digit_bits, items) = default_shape(gpu);
+        Self::with_shape(gpu, digit_bits, items)
     }
 
-    /// A sorter whose workgroups handle `items` (1..=255) contiguous pairs per thread, i.e.
-    /// blocks of `256 * items`. Results do not depend on it; for tuning and tests.
-    pub fn with_items_per_thread(gpu: &Gpu, items: u32) -> Self {
-        // 16-bit packed counters: a block must hold fewer than 65536 items.
+    /// A sorter with `digit_bits`-bit digits (4: 256-thread workgroups, items in 1..=255;
+    /// 8: 32-thread workgroups, items in 1..=2047) and `items` contiguous pairs per thread.
+    /// Results do not depend on the shape; for tuning and tests.
+    pub fn with_shape(gpu: &Gpu, digit_bits: u32, items: u32) -> Self {
+        // Packed 16-bit counters: a block must hold fewer than 65536 items.
+        let max_items = match digit_bits {
+            4 => 255,
+            8 => 2047,
+            _ => panic!("digit_bits must be 4 or 8, not {digit_bits}"),
+        };
         assert!(
-            (1..=255).contains(&items),
-            "items per thread {items} not in 1..=255"
+            (1..=max_items).contains(&items),
+            "items per thread {items} not in 1..={max_items}"
         );
-        for entry in ["sort_hist", "sort_scatter", "scan_reduce", "scan_block"] {
-            gpu.pipeline(SHADER, SOURCE, entry);
-        }
-        RadixSort {
+        let s = RadixSort {
             scratch: Mutex::new(SortScratch::default()),
             scan: Scan::new(),
+            digit_bits,
             items,
+        };
+        for entry in [
+            s.entry("hist"),
+            s.entry("scatter"),
+            "scan_reduce",
+            "scan_block",
+        ] {
+            gpu.pipeline(SHADER, SOURCE, entry);
+        }
+        s
+    }
+
+    fn entry(&self, kernel: &str) -> &'static str {
+        match (self.digit_bits, kernel) {
+            (4, "hist") => "sort_hist",
+            (4, _) => "sort_scatter",
+            (_, "hist") => "sort8_hist",
+            _ => "sort8_scatter",
+        }
+    }
+
+    /// Threads per workgroup of the sort kernels.
+    fn wg(&self) -> u32 {
+        if self.digit_bits == 4 {
+            WG
+        } else {
+            WG8
         }
     }
 
     /// Records a stable sort of the first `n` pairs of `keys`/`values` by `key & (2^bits - 1)`;
     /// equal (masked) keys keep their input order and the keys are written back unmasked.
-    /// The result is left in `keys`/`values`. `bits` is clamped to 1..=32; the cost is
-    /// `ceil(bits / 4)` passes.
+    /// The result is left in `keys`/`values`. `bits` is clamped to 1..=32 and costs
+    /// `ceil(bits / digit_bits)` passes; with an odd count the result is copied back from
+    /// scratch. Scratch: 8 bytes per pair plus small histograms (4-bit digits also keep 32
+    /// bytes per thread of prefix counts, i.e. 4 bytes per pair on GPUs).
     pub fn sort(
         &self,
         gpu: &Gpu,
@@ -281,9 +326,14 @@ impl RadixSort {
             return;
         }
         let bits = bits.clamp(1, 32);
-        let nblocks = n.div_ceil(WG * self.items);
-        let hist_len = nblocks * DIGITS;
-        let prefix_len = nblocks as u64 * (WG * 8) as u64;
+        let nblocks = n.div_ceil(self.wg() * self.items);
+        let hist_len = nblocks << self.digit_bits;
+        // Only the 4-bit kernels keep per-thread prefixes between hist and scatter.
+        let prefix_len = if self.digit_bits == 4 {
+            nblocks as u64 * (WG * 8) as u64
+        } else {
+            1
+        };
         let (k2, v2, hist, prefix, offsets) = {
             let mut s = self.scratch.lock().unwrap();
             (
@@ -294,10 +344,10 @@ impl RadixSort {
                 ensure(gpu, &mut s.offsets, "sort offsets", hist_len as u64 + 1).clone(),
             )
         };
-        let passes = bits.div_ceil(DIGIT_BITS);
+        let passes = bits.div_ceil(self.digit_bits);
         for pass in 0..passes {
-            let shift = pass * DIGIT_BITS;
-            let width = (bits - shift).min(DIGIT_BITS);
+            let shift = pass * self.digit_bits;
+            let width = (bits - shift).min(self.digit_bits);
             let mask = (1 << width) - 1;
             let p = params(gpu, [n, nblocks, shift, mask, self.items, 0, 0, 0]);
             let (src, dst) = if pass % 2 == 0 {
@@ -305,9 +355,9 @@ impl RadixSort {
             } else {
                 ((&k2, &v2), (keys, values))
             };
-            histogram(gpu, enc, &p, src.0, (&hist, &prefix), nblocks);
+            self.histogram(gpu, enc, &p, src.0, (&hist, &prefix), nblocks);
             self.scan.scan(gpu, enc, &hist, &offsets, hist_len);
-            scatter(gpu, enc, &p, src, (&offsets, &prefix), dst, nblocks);
+            self.scatter(gpu, enc, &p, src, (&offsets, &prefix), dst, nblocks);
         }
         if passes % 2 == 1 {
             let bytes = n as u64 * 4;
@@ -315,54 +365,53 @@ impl RadixSort {
             enc.copy_buffer_to_buffer(&v2, 0, values, 0, bytes);
         }
     }
-}
 
-fn histogram(
-    gpu: &Gpu,
-    enc: &mut wgpu::CommandEncoder,
-    p: &wgpu::Buffer,
-    keys: &wgpu::Buffer,
-    (hist, prefix): (&wgpu::Buffer, &wgpu::Buffer),
-    nblocks: u32,
-) {
-    let pipeline = gpu.pipeline(SHADER, SOURCE, "sort_hist");
-    dispatch(
-        gpu,
-        enc,
-        &pipeline,
-        &[
+    fn histogram(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        p: &wgpu::Buffer,
+        keys: &wgpu::Buffer,
+        (hist, prefix): (&wgpu::Buffer, &wgpu::Buffer),
+        nblocks: u32,
+    ) {
+        let pipeline = gpu.pipeline(SHADER, SOURCE, self.entry("hist"));
+        let mut bind = vec![
             p.as_entire_binding(),
             keys.as_entire_binding(),
             hist.as_entire_binding(),
-            prefix.as_entire_binding(),
-        ],
-        nblocks,
-    );
-}
+        ];
+        if self.digit_bits == 4 {
+            bind.push(prefix.as_entire_binding());
+        }
+        dispatch(gpu, enc, &pipeline, &bind, nblocks);
+    }
 
-fn scatter(
-    gpu: &Gpu,
-    enc: &mut wgpu::CommandEncoder,
-    p: &wgpu::Buffer,
-    src: (&wgpu::Buffer, &wgpu::Buffer),
-    (offsets, prefix): (&wgpu::Buffer, &wgpu::Buffer),
-    dst: (&wgpu::Buffer, &wgpu::Buffer),
-    nblocks: u32,
-) {
-    let pipeline = gpu.pipeline(SHADER, SOURCE, "sort_scatter");
-    dispatch(
-        gpu,
-        enc,
-        &pipeline,
-        &[
+    #[allow(clippy::too_many_arguments)]
+    fn scatter(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        p: &wgpu::Buffer,
+        src: (&wgpu::Buffer, &wgpu::Buffer),
+        (offsets, prefix): (&wgpu::Buffer, &wgpu::Buffer),
+        dst: (&wgpu::Buffer, &wgpu::Buffer),
+        nblocks: u32,
+    ) {
+        let pipeline = gpu.pipeline(SHADER, SOURCE, self.entry("scatter"));
+        let mut bind = vec![
             p.as_entire_binding(),
             src.0.as_entire_binding(),
             offsets.as_entire_binding(),
-            prefix.as_entire_binding(),
+        ];
+        if self.digit_bits == 4 {
+            bind.push(prefix.as_entire_binding());
+        }
+        bind.extend([
             src.1.as_entire_binding(),
             dst.0.as_entire_binding(),
             dst.1.as_entire_binding(),
-        ],
-        nblocks,
-    );
+        ]);
+        dispatch(gpu, enc, &pipeline, &bind, nblocks);
+    }
 }
