@@ -151,7 +151,7 @@ fn digit_of(key: u32) -> u32 {
 
 // 16 digit counters packed as 16-bit halves of 8 words, words 0..3 in `lo` and 4..7 in `hi`.
 // Updated and read with vector selects instead of a dynamically indexed private array, which
-// CPU drivers spill to memory and address lane by lane.
+// compilers tend to move out of registers (it measured slightly faster on lavapipe).
 struct Counters {
     lo: vec4<u32>,
     hi: vec4<u32>,
@@ -262,9 +262,7 @@ fn sort_scatter(
 const WG8: u32 = 32u;
 const WORDS8: u32 = 128u;
 
-@group(0) @binding(3) var<storage, read> vals8_in: array<u32>;
-@group(0) @binding(4) var<storage, read_write> keys8_out: array<u32>;
-@group(0) @binding(5) var<storage, read_write> vals8_out: array<u32>;
+// Same bindings as the 4-bit kernels.
 
 // sh8[w][t]: thread t's counters for digits 2w (low half) and 2w + 1 (high half).
 var<workgroup> sh8: array<array<u32, WG8>, WORDS8>;
@@ -302,6 +300,12 @@ fn block8_prefix(block: u32, lid: u32) {
     workgroupBarrier();
 }
 
+fn prefix8_index(block: u32, w: u32, lid: u32) -> u32 {
+    return (block * WORDS8 + w) * WG8 + lid;
+}
+
+// Block histograms as in sort_hist, and each thread's prefix column (1 byte per item at 512
+// items per thread) so that the scatter does not count again.
 @compute @workgroup_size(32)
 fn sort8_hist(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -312,6 +316,9 @@ fn sort8_hist(
     block8_prefix(block, lid);
     if block >= sp.nblocks {
         return;
+    }
+    for (var w = 0u; w < WORDS8; w++) {
+        prefix_out[prefix8_index(block, w, lid)] = sh8[w][lid];
     }
     for (var j = 0u; j < 256u / WG8; j++) {
         let d = lid * (256u / WG8) + j;
@@ -327,14 +334,17 @@ fn sort8_scatter(
 ) {
     let block = block_id(wid, nwg);
     let valid = block < sp.nblocks;
-    for (var j = 0u; j < 256u / WG8; j++) {
-        let d = lid * (256u / WG8) + j;
-        if valid {
+    if valid {
+        for (var j = 0u; j < 256u / WG8; j++) {
+            let d = lid * (256u / WG8) + j;
             sh8_base[d] = digit_offsets[d * sp.nblocks + block];
         }
+        // Only this thread reads its column, so it needs no barrier.
+        for (var w = 0u; w < WORDS8; w++) {
+            sh8[w][lid] = prefix_in[prefix8_index(block, w, lid)];
+        }
     }
-    // Its barriers also publish sh8_base.
-    block8_prefix(block, lid);
+    workgroupBarrier();
     if !valid {
         return;
     }
@@ -347,8 +357,8 @@ fn sort8_scatter(
         let p = sh8[w][lid];
         sh8[w][lid] = p + (1u << s);
         let dst = sh8_base[d] + ((p >> s) & 0xffffu);
-        keys8_out[dst] = k;
-        vals8_out[dst] = vals8_in[i];
+        keys_out[dst] = k;
+        vals_out[dst] = vals_in[i];
     }
 }
 

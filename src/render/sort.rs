@@ -5,7 +5,7 @@
 //!
 //! * [`RadixSort`]: stable LSD radix sort of `(u32 key, u32 value)` pairs by the low `bits`
 //!   bits of the key. Per digit: block histograms, one exclusive scan of them, stable scatter
-//!   (5 dispatches). GPUs get 4-bit digits in 256-thread workgroups; CPU adapters (lavapipe)
+//!   (3 to 5 dispatches). GPUs get 4-bit digits in 256-thread workgroups; CPU adapters (lavapipe)
 //!   8-bit digits in 32-thread workgroups, which halves the passes there.
 //! * [`Scan`] / [`exclusive_scan`]: exclusive prefix sum of `u32`s, reduce-then-scan over
 //!   blocks of `256 * items` elements (4096 on GPUs, 16384 on CPU adapters), recursing on the
@@ -311,8 +311,9 @@ impl RadixSort {
     /// equal (masked) keys keep their input order and the keys are written back unmasked.
     /// The result is left in `keys`/`values`. `bits` is clamped to 1..=32 and costs
     /// `ceil(bits / digit_bits)` passes; with an odd count the result is copied back from
-    /// scratch. Scratch: 8 bytes per pair plus small histograms (4-bit digits also keep 32
-    /// bytes per thread of prefix counts, i.e. 4 bytes per pair on GPUs).
+    /// scratch. Scratch: 8 bytes per pair, plus per-thread prefix counts (32 bytes per thread
+    /// with 4-bit digits, 512 with 8-bit: 4 and 1 bytes per pair with the default shapes) and
+    /// small histograms.
     pub fn sort(
         &self,
         gpu: &Gpu,
@@ -328,12 +329,8 @@ impl RadixSort {
         let bits = bits.clamp(1, 32);
         let nblocks = n.div_ceil(self.wg() * self.items);
         let hist_len = nblocks << self.digit_bits;
-        // Only the 4-bit kernels keep per-thread prefixes between hist and scatter.
-        let prefix_len = if self.digit_bits == 4 {
-            nblocks as u64 * (WG * 8) as u64
-        } else {
-            1
-        };
+        // Per-thread packed prefix counts, kept from hist to scatter: 2^digit_bits / 2 words.
+        let prefix_len = nblocks as u64 * (self.wg() << (self.digit_bits - 1)) as u64;
         let (k2, v2, hist, prefix, offsets) = {
             let mut s = self.scratch.lock().unwrap();
             (
@@ -376,14 +373,12 @@ impl RadixSort {
         nblocks: u32,
     ) {
         let pipeline = gpu.pipeline(SHADER, SOURCE, self.entry("hist"));
-        let mut bind = vec![
+        let bind = [
             p.as_entire_binding(),
             keys.as_entire_binding(),
             hist.as_entire_binding(),
+            prefix.as_entire_binding(),
         ];
-        if self.digit_bits == 4 {
-            bind.push(prefix.as_entire_binding());
-        }
         dispatch(gpu, enc, &pipeline, &bind, nblocks);
     }
 
@@ -399,19 +394,15 @@ impl RadixSort {
         nblocks: u32,
     ) {
         let pipeline = gpu.pipeline(SHADER, SOURCE, self.entry("scatter"));
-        let mut bind = vec![
+        let bind = [
             p.as_entire_binding(),
             src.0.as_entire_binding(),
             offsets.as_entire_binding(),
-        ];
-        if self.digit_bits == 4 {
-            bind.push(prefix.as_entire_binding());
-        }
-        bind.extend([
+            prefix.as_entire_binding(),
             src.1.as_entire_binding(),
             dst.0.as_entire_binding(),
             dst.1.as_entire_binding(),
-        ]);
+        ];
         dispatch(gpu, enc, &pipeline, &bind, nblocks);
     }
 }
