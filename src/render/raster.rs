@@ -6,7 +6,7 @@
 //! writing partial sums per intersection slot → per-Gaussian fixed-order sum and projection
 //! backward. No float atomics: gradients are bit-reproducible on one adapter.
 
-use super::sort::RadixSort;
+use super::sort::{RadixSort, Scan};
 use super::{Camera, RenderSettings, FOV_CLAMP, TILE};
 use crate::gpu::{dispatch, Gpu};
 use crate::splat::Splats;
@@ -29,7 +29,10 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
         ("render/project", format!("{COMMON}\n{PROJECT}")),
         ("render/bin", format!("{COMMON}\n{BIN}")),
         ("render/rasterize", format!("{COMMON}\n{RASTERIZE}")),
-        ("render/rasterize_subgroup", format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}")),
+        (
+            "render/rasterize_subgroup",
+            format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
+        ),
     ]
 }
 
@@ -194,11 +197,14 @@ fn slice(buf: &Buffer, offset: u64, size: u64) -> BindingResource<'_> {
 /// The subgroup backward needs subgroups of ≥ 4 lanes (64 pixels → ≤ 16 partial sums).
 /// `GSD_NO_SUBGROUPS=1` forces the portable kernel.
 fn use_subgroups(gpu: &Gpu) -> bool {
-    gpu.info.subgroups && gpu.info.subgroup_min >= 4 && std::env::var_os("GSD_NO_SUBGROUPS").is_none()
+    gpu.info.subgroups
+        && gpu.info.subgroup_min >= 4
+        && std::env::var_os("GSD_NO_SUBGROUPS").is_none()
 }
 
 pub struct Rasterizer {
     sort: RadixSort,
+    scan: Scan,
     profile: Option<std::sync::Mutex<Profile>>,
 }
 
@@ -212,17 +218,28 @@ struct Profile {
 
 impl Rasterizer {
     pub fn new(gpu: &Gpu) -> Rasterizer {
-        Rasterizer { sort: RadixSort::new(gpu), profile: None }
+        Rasterizer {
+            sort: RadixSort::new(gpu),
+            scan: Scan::new(),
+            profile: None,
+        }
     }
 
     /// A rasterizer that records the time of every pass (see [`Rasterizer::take_profile`]).
     pub fn with_profiling(gpu: &Gpu) -> Rasterizer {
-        Rasterizer { sort: RadixSort::new(gpu), profile: Some(Default::default()) }
+        Rasterizer {
+            sort: RadixSort::new(gpu),
+            scan: Scan::new(),
+            profile: Some(Default::default()),
+        }
     }
 
     /// (pass, milliseconds) since the last call, in execution order.
     pub fn take_profile(&self) -> Vec<(&'static str, f64)> {
-        self.profile.as_ref().map(|p| std::mem::take(&mut p.lock().unwrap().passes)).unwrap_or_default()
+        self.profile
+            .as_ref()
+            .map(|p| std::mem::take(&mut p.lock().unwrap().passes))
+            .unwrap_or_default()
     }
 
     fn mark(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, pass: &'static str) {
@@ -373,8 +390,8 @@ impl Rasterizer {
             ],
             groups,
         );
-        self.sort
-            .exclusive_scan(gpu, &mut enc, &counts_sorted, &offsets, splats.n);
+        self.scan
+            .scan(gpu, &mut enc, &counts_sorted, &offsets, splats.n);
         self.mark(gpu, &mut enc, "count_scan");
         gpu.queue.submit(Some(enc.finish()));
         // The one read-back per frame: the intersection count sizes the next buffers.
@@ -490,7 +507,11 @@ impl Rasterizer {
                 "rasterize_backward_subgroup",
             )
         } else {
-            gpu.pipeline("render/rasterize", &format!("{COMMON}\n{RASTERIZE}"), "rasterize_backward")
+            gpu.pipeline(
+                "render/rasterize",
+                &format!("{COMMON}\n{RASTERIZE}"),
+                "rasterize_backward",
+            )
         };
         let project = gpu.pipeline(
             "render/project",
