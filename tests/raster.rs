@@ -266,3 +266,36 @@ fn gradients_are_bit_identical_across_runs_100k() {
         assert_eq!(bits(x), bits(y), "{name}: gradients differ between runs");
     }
 }
+
+#[test]
+fn portable_and_subgroup_kernels_agree() {
+    let gpu = gpu();
+    let (splats, cam) = random_scene(21, 400, 100, 75);
+    let s = RenderSettings::default();
+    let px = (cam.width * cam.height) as usize;
+    let (v_rgb, v_a, v_d) = upstream(px, 5);
+    let v_img = gpu.buffer_from("v_img", &pack_img(&v_rgb, &v_a));
+    let v_depth = gpu.buffer_from(
+        "v_depth",
+        &v_d.iter().map(|v| *v as f32).collect::<Vec<_>>(),
+    );
+    let gs = GpuSplats::upload(&gpu, &splats).unwrap();
+    let mut outs = Vec::new();
+    for r in [Rasterizer::new(&gpu), Rasterizer::portable(&gpu)] {
+        let f = r.forward(&gpu, &gs, &cam, &s).unwrap();
+        let g = GpuGrads::new(&gpu, &gs);
+        r.backward(&gpu, &gs, &f, &v_img, &v_depth, &g, &new_stats(&gpu, gs.n));
+        outs.push((gpu.read::<f32>(&f.img, 4 * px), g.download(&gpu, &gs)));
+    }
+    // same arithmetic per pixel in the same order: identical images
+    assert_eq!(outs[0].0, outs[1].0);
+    // only the order of the per-tile sums differs
+    for (name, a, b) in [
+        ("means", &outs[0].1.means, &outs[1].1.means),
+        ("sh", &outs[0].1.sh, &outs[1].1.sh),
+        ("opacities", &outs[0].1.opacities, &outs[1].1.opacities),
+    ] {
+        let e = rel_err(&to_f64(a), &to_f64(b));
+        assert!(e < 1e-5, "{name}: portable vs subgroup rel err {e:.2e}");
+    }
+}

@@ -163,8 +163,8 @@ struct Contrib {
 fn pixel_step(p: ptr<function, Pixel>, k: u32, xyzo: vec4<f32>, conic: vec3<f32>, color: vec3<f32>) -> Contrib {
     var out: Contrib;
     let av = splat_alpha(xyzo.xy, conic, xyzo.w, (*p).pc);
+    // Branch-free (see the forward); with alpha = 0 every update below is an exact no-op.
     let alpha = select(0.0, av.x, k < (*p).last);
-    if (alpha == 0.0) { return out; }
     let ra = 1.0 / (1.0 - alpha);
     let T = (*p).T * ra;
     let w = alpha * T;
@@ -174,7 +174,7 @@ fn pixel_step(p: ptr<function, Pixel>, k: u32, xyzo: vec4<f32>, conic: vec3<f32>
     (*p).T = T;
     (*p).S += w * c;
     (*p).Sz += w * xyzo.z;
-    let s = select(av.y * v_alpha, 0.0, xyzo.w * av.y > ALPHA_MAX);
+    let s = select(av.y * v_alpha, 0.0, xyzo.w * av.y > ALPHA_MAX || alpha == 0.0);
     let d = xyzo.xy - (*p).pc;
     out.a = s * vec4<f32>(1.0, d.x * d.x, d.x * d.y, d.y * d.y);
     out.b = s * d;

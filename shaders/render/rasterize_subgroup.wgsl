@@ -1,14 +1,72 @@
-// Backward compositing with subgroup reductions (compiled only where the adapter supports
-// subgroups with at least 4 lanes): each subgroup sums its pixels' ten partial sums per splat
-// with subgroupAdd, then the ≤ 16 subgroup totals are added in a fixed order. Hardware
-// subgroup reductions are deterministic on a given adapter, so gradients stay bit-reproducible,
-// and batches of 32 splats need only three barriers.
+// Compositing kernels that use subgroup operations (compiled only where the adapter supports
+// subgroups with at least 4 lanes). Splat data reaches the lanes by subgroupShuffle from the
+// lane that loaded it, instead of through workgroup memory: on SIMD-on-CPU implementations
+// (lavapipe) a uniform-index workgroup-memory read is a per-lane gather and dominated the
+// run time; on GPUs shuffles are register moves. Hardware subgroup reductions are
+// deterministic on a given adapter, so gradients stay bit-reproducible.
 
+@compute @workgroup_size(64)
+fn rasterize_forward_subgroup(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+    @builtin(subgroup_size) sg_size: u32,
+) {
+    if (linear_group(wid, nwg) >= P.dims.z * P.dims.w) { return; }
+    let t = tile_info(wid, nwg, lid);
+    let pc = vec2<f32>(f32(t.px) + 0.5, f32(t.py) + 0.5);
+    var done = !t.inside;
+    var T = 1.0;
+    var rgb = vec3<f32>(0.0);
+    var z = 0.0;
+    var last_k = t.start;
+    // Each subgroup walks the tile's list on its own: no workgroup barriers.
+    for (var bs = t.start; bs < t.end; bs += sg_size) {
+        if (subgroupAll(done)) { break; }
+        var my_xyzo = vec4<f32>(0.0);
+        var my_conic = vec4<f32>(0.0);
+        var my_color = vec4<f32>(0.0);
+        if (bs + lane < t.end) {
+            let g = isect_gauss[isect_vals[bs + lane]];
+            my_xyzo = proj[3u * g];
+            my_conic = proj[3u * g + 1u];
+            my_color = proj[3u * g + 2u];
+        }
+        let cnt = min(sg_size, t.end - bs);
+        for (var j = 0u; j < cnt; j++) {
+            let xyzo = subgroupShuffle(my_xyzo, j);
+            let conic = subgroupShuffle(my_conic, j);
+            let color = subgroupShuffle(my_color, j);
+            let alpha = splat_alpha(xyzo.xy, conic.xyz, xyzo.w, pc).x;
+            let next_t = T * (1.0 - alpha);
+            let stop = next_t <= T_MIN && !done;
+            let live = alpha > 0.0 && !done && !stop;
+            let w = select(0.0, alpha * T, live);
+            rgb += w * color.xyz;
+            z += w * xyzo.z;
+            T = select(T, next_t, live);
+            last_k = select(last_k, bs + j + 1u, live);
+            done = done || stop;
+        }
+    }
+    if (t.inside) {
+        let pix = t.py * P.dims.x + t.px;
+        let bg = P.background.xyz;
+        out_img[4u * pix] = rgb.x + T * bg.x;
+        out_img[4u * pix + 1u] = rgb.y + T * bg.y;
+        out_img[4u * pix + 2u] = rgb.z + T * bg.z;
+        out_img[4u * pix + 3u] = 1.0 - T;
+        out_depth[pix] = z;
+        final_t[pix] = T;
+        last[pix] = last_k;
+    }
+}
+
+// Backward: each subgroup sums its pixels' ten partial sums per splat with subgroupAdd; the
+// ≤ 16 subgroup totals per splat are then added in a fixed order. Batches of SB splats.
 const SB: u32 = 32u;
 const MAX_SG: u32 = 16u; // 64 pixels / 4 lanes
-var<workgroup> g_xyzo: array<vec4<f32>, SB>;
-var<workgroup> g_conic: array<vec4<f32>, SB>;
-var<workgroup> g_color: array<vec4<f32>, SB>;
 var<workgroup> g_slot: array<u32, SB>;
 var<workgroup> g_part: array<f32, 5120>; // SB * MAX_SG * NQ
 var<workgroup> g_max_last: atomic<u32>;
@@ -38,33 +96,44 @@ fn rasterize_backward_subgroup(
     for (var bi = 0u; bi < nb; bi++) {
         let bs = t.start + (nb - 1u - bi) * SB;
         let cnt = min(SB, eff_end - bs);
-        if (lid < cnt) {
-            let slot = isect_vals[bs + lid];
-            let g = isect_gauss[slot];
-            g_slot[lid] = slot;
-            g_xyzo[lid] = proj[3u * g];
-            g_conic[lid] = proj[3u * g + 1u];
-            g_color[lid] = proj[3u * g + 2u];
-        }
-        workgroupBarrier();
-        for (var jj = 0u; jj < cnt; jj++) {
-            let j = cnt - 1u - jj;
-            let c = pixel_step(&px, bs + j, g_xyzo[j], g_conic[j].xyz, g_color[j].xyz);
-            let a = subgroupAdd(c.a);
-            let b = subgroupAdd(c.b);
-            let cc = subgroupAdd(c.c);
-            if (lane == 0u) {
-                let o = (j * MAX_SG + sg) * NQ;
-                g_part[o] = a.x;
-                g_part[o + 1u] = a.y;
-                g_part[o + 2u] = a.z;
-                g_part[o + 3u] = a.w;
-                g_part[o + 4u] = b.x;
-                g_part[o + 5u] = b.y;
-                g_part[o + 6u] = cc.x;
-                g_part[o + 7u] = cc.y;
-                g_part[o + 8u] = cc.z;
-                g_part[o + 9u] = cc.w;
+        if (lid < cnt) { g_slot[lid] = isect_vals[bs + lid]; }
+        // walk the batch back to front, sg_size splats at a time, loaded one per lane
+        let chunks = (cnt + sg_size - 1u) / sg_size;
+        for (var ci = 0u; ci < chunks; ci++) {
+            let cs = (chunks - 1u - ci) * sg_size;
+            var my_xyzo = vec4<f32>(0.0);
+            var my_conic = vec4<f32>(0.0);
+            var my_color = vec4<f32>(0.0);
+            if (cs + lane < cnt) {
+                let g = isect_gauss[isect_vals[bs + cs + lane]];
+                my_xyzo = proj[3u * g];
+                my_conic = proj[3u * g + 1u];
+                my_color = proj[3u * g + 2u];
+            }
+            let ccnt = min(sg_size, cnt - cs);
+            for (var jj = 0u; jj < ccnt; jj++) {
+                let jl = ccnt - 1u - jj;
+                let xyzo = subgroupShuffle(my_xyzo, jl);
+                let conic = subgroupShuffle(my_conic, jl);
+                let color = subgroupShuffle(my_color, jl);
+                let j = cs + jl;
+                let c = pixel_step(&px, bs + j, xyzo, conic.xyz, color.xyz);
+                let a = subgroupAdd(c.a);
+                let b = subgroupAdd(c.b);
+                let cc = subgroupAdd(c.c);
+                if (lane == 0u) {
+                    let o = (j * MAX_SG + sg) * NQ;
+                    g_part[o] = a.x;
+                    g_part[o + 1u] = a.y;
+                    g_part[o + 2u] = a.z;
+                    g_part[o + 3u] = a.w;
+                    g_part[o + 4u] = b.x;
+                    g_part[o + 5u] = b.y;
+                    g_part[o + 6u] = cc.x;
+                    g_part[o + 7u] = cc.y;
+                    g_part[o + 8u] = cc.z;
+                    g_part[o + 9u] = cc.w;
+                }
             }
         }
         workgroupBarrier();

@@ -205,6 +205,7 @@ fn use_subgroups(gpu: &Gpu) -> bool {
 pub struct Rasterizer {
     sort: RadixSort,
     scan: Scan,
+    portable: bool,
     profile: Option<std::sync::Mutex<Profile>>,
 }
 
@@ -221,16 +222,33 @@ impl Rasterizer {
         Rasterizer {
             sort: RadixSort::new(gpu),
             scan: Scan::new(),
+            portable: false,
             profile: None,
         }
+    }
+
+    /// A rasterizer that never uses subgroup operations (the fallback for adapters without
+    /// them; also `GSD_NO_SUBGROUPS=1`). Tests compare it with the subgroup kernels.
+    pub fn portable(gpu: &Gpu) -> Rasterizer {
+        Rasterizer {
+            portable: true,
+            ..Rasterizer::new(gpu)
+        }
+    }
+
+    /// Subgroup kernels need subgroups of ≥ 4 lanes (64 pixels → ≤ 16 partial sums).
+    fn subgroups(&self, gpu: &Gpu) -> bool {
+        !self.portable
+            && gpu.info.subgroups
+            && gpu.info.subgroup_min >= 4
+            && std::env::var_os("GSD_NO_SUBGROUPS").is_none()
     }
 
     /// A rasterizer that records the time of every pass (see [`Rasterizer::take_profile`]).
     pub fn with_profiling(gpu: &Gpu) -> Rasterizer {
         Rasterizer {
-            sort: RadixSort::new(gpu),
-            scan: Scan::new(),
             profile: Some(Default::default()),
+            ..Rasterizer::new(gpu)
         }
     }
 
@@ -342,11 +360,19 @@ impl Rasterizer {
         let gather = gpu.pipeline("render/bin", &bin_src, "gather_counts");
         let emit = gpu.pipeline("render/bin", &bin_src, "emit_intersections");
         let ranges_p = gpu.pipeline("render/bin", &bin_src, "tile_ranges");
-        let raster = gpu.pipeline(
-            "render/rasterize",
-            &format!("{COMMON}\n{RASTERIZE}"),
-            "rasterize_forward",
-        );
+        let raster = if self.subgroups(gpu) {
+            gpu.pipeline(
+                "render/rasterize_subgroup",
+                &format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
+                "rasterize_forward_subgroup",
+            )
+        } else {
+            gpu.pipeline(
+                "render/rasterize",
+                &format!("{COMMON}\n{RASTERIZE}"),
+                "rasterize_forward",
+            )
+        };
 
         let mut enc = gpu.device.create_command_encoder(&Default::default());
         self.mark(gpu, &mut enc, "start");
@@ -500,7 +526,7 @@ impl Rasterizer {
         let m = frame.num_intersections as u64;
         let tiles = frame.width.div_ceil(RTILE) * frame.height.div_ceil(RTILE);
         let isect_grads = gpu.buffer("isect_grads", 4 * NQ * m);
-        let raster = if use_subgroups(gpu) {
+        let raster = if self.subgroups(gpu) {
             gpu.pipeline(
                 "render/rasterize_subgroup",
                 &format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
