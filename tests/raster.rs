@@ -299,3 +299,32 @@ fn portable_and_subgroup_kernels_agree() {
         assert!(e < 1e-5, "{name}: portable vs subgroup rel err {e:.2e}");
     }
 }
+
+#[test]
+fn chunked_projection_is_identical() {
+    // Millions of Gaussians exceed one storage binding (SH at degree 3 is 192 B each) and are
+    // projected in chunks bound at offsets; small chunks exercise the same path here.
+    let gpu = gpu();
+    let (splats, cam) = gsd::splat::demo::random_scene(8, 3000, 160, 120);
+    let s = RenderSettings::default();
+    let px = (cam.width * cam.height) as usize;
+    let (v_rgb, v_a, v_d) = upstream(px, 7);
+    let v_img = gpu.buffer_from("v_img", &pack_img(&v_rgb, &v_a));
+    let v_depth = gpu.buffer_from(
+        "v_depth",
+        &v_d.iter().map(|v| *v as f32).collect::<Vec<_>>(),
+    );
+    let gs = GpuSplats::upload(&gpu, &splats).unwrap();
+    let mut outs = Vec::new();
+    for r in [
+        Rasterizer::new(&gpu),
+        Rasterizer::with_chunk_size(&gpu, 512),
+    ] {
+        let f = r.forward(&gpu, &gs, &cam, &s).unwrap();
+        let g = GpuGrads::new(&gpu, &gs);
+        r.backward(&gpu, &gs, &f, &v_img, &v_depth, &g, &new_stats(&gpu, gs.n));
+        outs.push((gpu.read::<f32>(&f.img, 4 * px), g.download(&gpu, &gs)));
+    }
+    assert_eq!(outs[0].0, outs[1].0);
+    assert_eq!(outs[0].1, outs[1].1);
+}

@@ -1,4 +1,5 @@
-//! Every WGSL kernel family parses and validates with naga (as compiled: prelude + family).
+//! Every WGSL file is parsed and validated by naga, as compiled: files that are composed with
+//! a prelude (render kernels) through their module's `shader_sources`, the rest standalone.
 
 fn validate(name: &str, src: &str) {
     let module = naga::front::wgsl::parse_str(src)
@@ -11,11 +12,34 @@ fn validate(name: &str, src: &str) {
         .unwrap_or_else(|e| panic!("{name}: {e:?}"));
 }
 
+fn wgsl_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            wgsl_files(&p, out);
+        } else if p.extension().is_some_and(|x| x == "wgsl") {
+            out.push(p);
+        }
+    }
+}
+
 #[test]
-fn render_shaders_validate() {
-    let sources = gsd::render::raster::shader_sources();
-    assert!(sources.len() >= 3);
-    for (name, src) in sources {
-        validate(name, &src);
+fn every_wgsl_file_validates() {
+    let mut composed = gsd::render::raster::shader_sources();
+    composed.extend(gsd::loss::shader_sources());
+    for (name, src) in &composed {
+        validate(name, src);
+    }
+    let mut files = Vec::new();
+    wgsl_files(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders"),
+        &mut files,
+    );
+    assert!(files.len() >= 6, "found only {} shader files", files.len());
+    for f in files {
+        let text = std::fs::read_to_string(&f).unwrap();
+        if !composed.iter().any(|(_, src)| src.contains(text.trim())) {
+            validate(&f.display().to_string(), &text);
+        }
     }
 }

@@ -206,6 +206,8 @@ pub struct Rasterizer {
     sort: RadixSort,
     scan: Scan,
     portable: bool,
+    /// Gaussians per projection chunk (default: as many as the binding limit allows).
+    chunk: Option<u32>,
     profile: Option<std::sync::Mutex<Profile>>,
 }
 
@@ -223,7 +225,21 @@ impl Rasterizer {
             sort: RadixSort::new(gpu),
             scan: Scan::new(),
             portable: false,
+            chunk: None,
             profile: None,
+        }
+    }
+
+    /// Projects in chunks of `gaussians` (a multiple of 256): what happens anyway when the
+    /// per-Gaussian buffers exceed one storage binding; tests use small chunks to check it.
+    pub fn with_chunk_size(gpu: &Gpu, gaussians: u32) -> Rasterizer {
+        assert!(
+            gaussians > 0 && gaussians % 256 == 0,
+            "chunk size must be a positive multiple of 256"
+        );
+        Rasterizer {
+            chunk: Some(gaussians),
+            ..Rasterizer::new(gpu)
         }
     }
 
@@ -305,8 +321,10 @@ impl Rasterizer {
     }
 
     /// Chunks (offset, count) of the Gaussian range.
-    fn chunks(gpu: &Gpu, splats: &GpuSplats) -> Vec<(u32, u32)> {
-        let size = chunk_size(gpu, splats.sh_degree);
+    fn chunks(&self, gpu: &Gpu, splats: &GpuSplats) -> Vec<(u32, u32)> {
+        let size = self
+            .chunk
+            .unwrap_or_else(|| chunk_size(gpu, splats.sh_degree));
         let mut out = Vec::new();
         let mut off = 0;
         while off < splats.n {
@@ -335,7 +353,7 @@ impl Rasterizer {
         gpu.check_binding("the projected Gaussians", 48 * n)?;
         gpu.check_binding("the output image", 16 * pixels)?;
 
-        let chunks = Self::chunks(gpu, splats);
+        let chunks = self.chunks(gpu, splats);
         let params: Vec<Buffer> = chunks
             .iter()
             .map(|&c| gpu.uniform("params", &self.params(cam, s, splats, c)))
@@ -568,7 +586,7 @@ impl Rasterizer {
         }
         self.mark(gpu, &mut enc, "rasterize_backward");
         let k3 = 12 * splats.coeffs() as u64;
-        for (&(off, cnt), pb) in Self::chunks(gpu, splats).iter().zip(&frame.params) {
+        for (&(off, cnt), pb) in self.chunks(gpu, splats).iter().zip(&frame.params) {
             let (o, c) = (off as u64, cnt as u64);
             dispatch(
                 gpu,

@@ -1,0 +1,95 @@
+//! `gsd render` renders the gsplat fixture scenes, converted to PLY, to the reference images.
+
+mod common;
+
+use clap::Parser;
+use common::load_gsplat_case;
+
+fn read_png_rgb(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
+    let img = image::open(path).unwrap().to_rgb8();
+    (img.width(), img.height(), img.into_raw())
+}
+
+#[test]
+fn render_command_reproduces_gsplat_images() {
+    let dir = std::env::temp_dir().join(format!("gsd_cli_render_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for name in ["tiny_case", "basic_case"] {
+        let Some(case) = load_gsplat_case(name) else {
+            return;
+        };
+        let ply = dir.join(format!("{name}.ply"));
+        gsd::splat::ply::write_ply(&ply, &case.splats).unwrap();
+        let cam = dir.join(format!("{name}.json"));
+        std::fs::write(&cam, serde_json::to_string(&case.cam).unwrap()).unwrap();
+        let out = dir.join(format!("{name}.png"));
+        let depth = dir.join(format!("{name}_depth.png"));
+        let args = [
+            "gsd",
+            "render",
+            "--ply",
+            ply.to_str().unwrap(),
+            "--camera",
+            cam.to_str().unwrap(),
+        ];
+        let mut args: Vec<&str> = args.to_vec();
+        args.extend([
+            "--out",
+            out.to_str().unwrap(),
+            "--depth",
+            depth.to_str().unwrap(),
+        ]);
+        gsd::cli::run(gsd::cli::Cli::try_parse_from(args).unwrap()).unwrap();
+        let (w, h, rgb) = read_png_rgb(&out);
+        assert_eq!((w, h), (case.cam.width, case.cam.height));
+        // 8-bit quantisation of the reference image: at most half a step off (plus rounding slack)
+        let mut worst = 0.0f32;
+        for (p, px) in rgb.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                let want = case.out_img[4 * p + c].clamp(0.0, 1.0) * 255.0;
+                worst = worst.max((px[c] as f32 - want).abs());
+            }
+        }
+        assert!(
+            worst <= 0.51,
+            "{name}: PNG differs from gsplat by {worst} levels"
+        );
+        let d = image::open(&depth).unwrap();
+        assert_eq!((d.width(), d.height()), (w, h));
+        assert!(
+            matches!(d, image::DynamicImage::ImageLuma16(_)),
+            "depth PNG must be 16-bit"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn render_command_reports_bad_files() {
+    let dir = std::env::temp_dir().join(format!("gsd_cli_bad_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ply = dir.join("broken.ply");
+    std::fs::write(
+        &ply,
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 10\n",
+    )
+    .unwrap();
+    let err = gsd::cli::run(
+        gsd::cli::Cli::try_parse_from(["gsd", "render", "--ply", ply.to_str().unwrap()]).unwrap(),
+    )
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("broken.ply"), "{err:#}");
+    let cam = dir.join("cam.json");
+    std::fs::write(
+        &cam,
+        br#"{"width": 10, "height": 0, "fx": 1, "fy": 1, "cx": 0, "cy": 0}"#,
+    )
+    .unwrap();
+    let err = gsd::cli::run(
+        gsd::cli::Cli::try_parse_from(["gsd", "render", "--camera", cam.to_str().unwrap()])
+            .unwrap(),
+    )
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("cam.json"), "{err:#}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
