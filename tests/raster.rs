@@ -281,22 +281,30 @@ fn portable_and_subgroup_kernels_agree() {
     );
     let gs = GpuSplats::upload(&gpu, &splats).unwrap();
     let mut outs = Vec::new();
-    for r in [Rasterizer::new(&gpu), Rasterizer::portable(&gpu)] {
+    for r in [
+        Rasterizer::portable(&gpu),
+        Rasterizer::with_pixels_per_thread(&gpu, 1),
+        Rasterizer::with_pixels_per_thread(&gpu, 2),
+        Rasterizer::with_pixels_per_thread(&gpu, 4),
+    ] {
         let f = r.forward(&gpu, &gs, &cam, &s).unwrap();
         let g = GpuGrads::new(&gpu, &gs);
         r.backward(&gpu, &gs, &f, &v_img, &v_depth, &g, &new_stats(&gpu, gs.n));
         outs.push((gpu.read::<f32>(&f.img, 4 * px), g.download(&gpu, &gs)));
     }
-    // same arithmetic per pixel in the same order: identical images
-    assert_eq!(outs[0].0, outs[1].0);
-    // only the order of the per-tile sums differs
-    for (name, a, b) in [
-        ("means", &outs[0].1.means, &outs[1].1.means),
-        ("sh", &outs[0].1.sh, &outs[1].1.sh),
-        ("opacities", &outs[0].1.opacities, &outs[1].1.opacities),
-    ] {
-        let e = rel_err(&to_f64(a), &to_f64(b));
-        assert!(e < 1e-5, "{name}: portable vs subgroup rel err {e:.2e}");
+    for o in &outs[1..] {
+        // same arithmetic per pixel in the same order: identical images
+        assert_eq!(outs[0].0, o.0);
+        // only the order of the per-tile sums differs
+        for (name, a, b) in [
+            ("means", &o.1.means, &outs[0].1.means),
+            ("sh", &o.1.sh, &outs[0].1.sh),
+            ("opacities", &o.1.opacities, &outs[0].1.opacities),
+            ("quats", &o.1.quats, &outs[0].1.quats),
+        ] {
+            let e = rel_err(&to_f64(a), &to_f64(b));
+            assert!(e < 1e-5, "{name}: subgroup vs portable rel err {e:.2e}");
+        }
     }
 }
 

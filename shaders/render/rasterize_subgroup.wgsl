@@ -63,8 +63,13 @@ fn rasterize_forward_subgroup(
     }
 }
 
-// Backward: each subgroup sums its pixels' ten partial sums per splat with subgroupAdd; the
-// ≤ 16 subgroup totals per splat are then added in a fixed order. Batches of SB splats.
+// Backward: each thread walks PPT pixels of the tile (rows lid/8 + m·64/PPT/8), adds their ten
+// partial sums per splat in registers, and each subgroup reduces them with subgroupAdd; the
+// ≤ 16 subgroup totals per splat are then added in a fixed order. PPT > 1 divides the number
+// of reductions per (pixel, splat) pair by PPT: it pays where a subgroup is a CPU SIMD vector
+// (lavapipe); GPUs keep PPT = 1 and 64 threads per tile.
+const PPT: u32 = 1u; // specialised by the host (raster.rs) to 1, 2 or 4
+const MAX_PPT: u32 = 4u;
 const SB: u32 = 32u;
 const MAX_SG: u32 = 16u; // 64 pixels / 4 lanes
 var<workgroup> g_slot: array<u32, SB>;
@@ -72,7 +77,7 @@ var<workgroup> g_part: array<f32, 5120>; // SB * MAX_SG * NQ
 var<workgroup> g_max_last: atomic<u32>;
 var<workgroup> g_end: u32;
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(64 / PPT)
 fn rasterize_backward_subgroup(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -81,22 +86,26 @@ fn rasterize_backward_subgroup(
     @builtin(subgroup_size) sg_size: u32,
 ) {
     if (linear_group(wid, nwg) >= P.dims.z * P.dims.w) { return; }
-    let t = tile_info(wid, nwg, lid);
-    if (lid == 0u) { atomicStore(&g_max_last, t.start); }
+    let nthreads = NPIX / PPT;
+    let t0 = tile_info(wid, nwg, lid);
+    if (lid == 0u) { atomicStore(&g_max_last, t0.start); }
     workgroupBarrier();
-    var px = load_pixel(t);
-    atomicMax(&g_max_last, px.last);
+    var px: array<Pixel, MAX_PPT>;
+    for (var m = 0u; m < PPT; m++) {
+        px[m] = load_pixel(tile_info(wid, nwg, lid + m * nthreads));
+        atomicMax(&g_max_last, px[m].last);
+    }
     workgroupBarrier();
     if (lid == 0u) { g_end = atomicLoad(&g_max_last); }
     let eff_end = workgroupUniformLoad(&g_end);
     let sg = lid / sg_size;
-    let n_sg = (NPIX + sg_size - 1u) / sg_size;
+    let n_sg = (nthreads + sg_size - 1u) / sg_size;
 
-    let nb = (eff_end - t.start + SB - 1u) / SB;
+    let nb = (eff_end - t0.start + SB - 1u) / SB;
     for (var bi = 0u; bi < nb; bi++) {
-        let bs = t.start + (nb - 1u - bi) * SB;
+        let bs = t0.start + (nb - 1u - bi) * SB;
         let cnt = min(SB, eff_end - bs);
-        if (lid < cnt) { g_slot[lid] = isect_vals[bs + lid]; }
+        for (var i = lid; i < cnt; i += nthreads) { g_slot[i] = isect_vals[bs + i]; }
         // walk the batch back to front, sg_size splats at a time, loaded one per lane
         let chunks = (cnt + sg_size - 1u) / sg_size;
         for (var ci = 0u; ci < chunks; ci++) {
@@ -114,10 +123,19 @@ fn rasterize_backward_subgroup(
             for (var jj = 0u; jj < ccnt; jj++) {
                 let jl = ccnt - 1u - jj;
                 let xyzo = subgroupShuffle(my_xyzo, jl);
-                let conic = subgroupShuffle(my_conic, jl);
-                let color = subgroupShuffle(my_color, jl);
+                let conic = subgroupShuffle(my_conic, jl).xyz;
+                let color = subgroupShuffle(my_color, jl).xyz;
                 let j = cs + jl;
-                let c = pixel_step(&px, bs + j, xyzo, conic.xyz, color.xyz);
+                var c: Contrib;
+                for (var m = 0u; m < PPT; m++) {
+                    // (a pointer into the array trips naga 30's SPIR-V writer: copy in and out)
+                    var p = px[m];
+                    let cm = pixel_step(&p, bs + j, xyzo, conic, color);
+                    px[m] = p;
+                    c.a += cm.a;
+                    c.b += cm.b;
+                    c.c += cm.c;
+                }
                 let a = subgroupAdd(c.a);
                 let b = subgroupAdd(c.b);
                 let cc = subgroupAdd(c.c);
@@ -137,7 +155,7 @@ fn rasterize_backward_subgroup(
             }
         }
         workgroupBarrier();
-        for (var e = lid; e < cnt * NQ; e += NPIX) {
+        for (var e = lid; e < cnt * NQ; e += nthreads) {
             let j = e / NQ;
             let q = e % NQ;
             var sum = 0.0;

@@ -172,7 +172,19 @@ impl Gpu {
     /// A compute pipeline for `entry` in the WGSL `source`, compiled once per (name, entry).
     /// `name` identifies the source (and its specialisation, if the text was generated).
     pub fn pipeline(&self, name: &str, source: &str, entry: &str) -> wgpu::ComputePipeline {
-        let key = (name.to_string(), entry.to_string());
+        self.pipeline_with(name, source, entry, &[])
+    }
+
+    /// Like [`Gpu::pipeline`], with WGSL `override` constants (part of the cache key).
+    pub fn pipeline_with(
+        &self,
+        name: &str,
+        source: &str,
+        entry: &str,
+        constants: &[(&str, f64)],
+    ) -> wgpu::ComputePipeline {
+        let spec: Vec<String> = constants.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        let key = (name.to_string(), format!("{entry}|{}", spec.join(",")));
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return p.clone();
         }
@@ -196,7 +208,10 @@ impl Gpu {
                 layout: None,
                 module: &module,
                 entry_point: Some(entry),
-                compilation_options: Default::default(),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants,
+                    ..Default::default()
+                },
                 cache: None,
             });
         self.pipelines.lock().unwrap().insert(key, p.clone());

@@ -208,6 +208,7 @@ pub struct Rasterizer {
     portable: bool,
     /// Gaussians per projection chunk (default: as many as the binding limit allows).
     chunk: Option<u32>,
+    ppt: Option<u32>,
     profile: Option<std::sync::Mutex<Profile>>,
 }
 
@@ -226,6 +227,7 @@ impl Rasterizer {
             scan: Scan::new(),
             portable: false,
             chunk: None,
+            ppt: None,
             profile: None,
         }
     }
@@ -258,6 +260,31 @@ impl Rasterizer {
             && gpu.info.subgroups
             && gpu.info.subgroup_min >= 4
             && std::env::var_os("GSD_NO_SUBGROUPS").is_none()
+    }
+
+    /// Pixels per thread of the subgroup backward: 4 on CPU adapters, where a subgroup is one
+    /// SIMD vector and each reduction is costly, 1 on GPUs (`GSD_PPT` overrides: 1, 2 or 4).
+    fn pixels_per_thread(&self, gpu: &Gpu) -> u32 {
+        if let Some(p) = self.ppt {
+            return p;
+        }
+        match std::env::var("GSD_PPT").ok().and_then(|v| v.parse().ok()) {
+            Some(p @ (1 | 2 | 4)) => p,
+            _ if gpu.info.device_type == "Cpu" => 4,
+            _ => 1,
+        }
+    }
+
+    /// Forces the pixels-per-thread of the subgroup backward (1, 2 or 4; tests).
+    pub fn with_pixels_per_thread(gpu: &Gpu, ppt: u32) -> Rasterizer {
+        assert!(
+            matches!(ppt, 1 | 2 | 4),
+            "pixels per thread must be 1, 2 or 4"
+        );
+        Rasterizer {
+            ppt: Some(ppt),
+            ..Rasterizer::new(gpu)
+        }
     }
 
     /// A rasterizer that records the time of every pass (see [`Rasterizer::take_profile`]).
@@ -545,9 +572,13 @@ impl Rasterizer {
         let tiles = frame.width.div_ceil(RTILE) * frame.height.div_ceil(RTILE);
         let isect_grads = gpu.buffer("isect_grads", 4 * NQ * m);
         let raster = if self.subgroups(gpu) {
+            // specialised by text: naga 30's SPIR-V writer trips over override expressions here
+            let ppt = self.pixels_per_thread(gpu);
+            let src =
+                RASTERIZE_SG.replace("const PPT: u32 = 1u;", &format!("const PPT: u32 = {ppt}u;"));
             gpu.pipeline(
-                "render/rasterize_subgroup",
-                &format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
+                &format!("render/rasterize_subgroup_ppt{ppt}"),
+                &format!("{COMMON}\n{RASTERIZE}\n{src}"),
                 "rasterize_backward_subgroup",
             )
         } else {
