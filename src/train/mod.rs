@@ -1,0 +1,3 @@
+//! Optimisation of the Gaussian parameters: Adam on the GPU.
+
+pub mod adam;
