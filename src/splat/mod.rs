@@ -1,6 +1,7 @@
 //! The Gaussian model on the CPU side: parameters in gsplat's conventions.
 
 pub mod demo;
+pub mod densify;
 pub mod ply;
 
 /// Number of SH coefficients per colour channel for degree `d`.
