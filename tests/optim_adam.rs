@@ -199,3 +199,27 @@ fn exp_lr_is_log_linear() {
     assert!((q - want).abs() <= want * 1e-6);
     assert_eq!(exp_lr(5, 10, 0.0, 0.0), 0.0);
 }
+
+#[test]
+fn adam_chunked_dispatch_gives_same_bits() {
+    let mut rng = Rng::new(8);
+    let s = random_splats(&mut rng, 2000, 3);
+    let g = random_splats(&mut rng, 2000, 3);
+    let run = |gpu: &Gpu| {
+        let gs = GpuSplats::upload(gpu, &s).unwrap();
+        let grads = GpuGrads::new(gpu, &gs);
+        write_grads(gpu, &grads, &g);
+        let mut adam = Adam::new(gpu, &gs);
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        for _ in 0..3 {
+            adam.step(gpu, &mut enc, &gs, &grads, &LR);
+        }
+        gpu.queue.submit(Some(enc.finish()));
+        (gs.download(gpu), adam.download(gpu))
+    };
+    let whole = run(&gpu());
+    // 64 KiB bindings: the SH group (96K values) runs in several chunks.
+    let mut small = gpu();
+    small.info.max_storage_binding = 1 << 16;
+    assert!(run(&small) == whole);
+}

@@ -380,6 +380,13 @@ fn densify_is_deterministic() {
     let b = run(&gpu, &s, &m, &v, &stats, &cfg, 3);
     assert_eq!(a.report, b.report);
     assert!(bits(&a) == bits(&b), "two runs differ");
+    // Gathers chunked to fit a small binding limit give the same bits (the random stream is
+    // keyed by the global parent index).
+    let mut small = Gpu::new(None).unwrap();
+    small.info.max_storage_binding = 1 << 16;
+    let d = run(&small, &s, &m, &v, &stats, &cfg, 3);
+    assert_eq!(a.report, d.report);
+    assert!(bits(&a) == bits(&d), "chunked run differs");
     let c = run(&gpu, &s, &m, &v, &stats, &cfg, 4);
     assert_eq!(a.report, c.report);
     assert_ne!(

@@ -23,7 +23,14 @@ struct Cfg {
     len: u32,
     // reset_opacity: logit of the largest opacity kept
     max_logit: f32,
-    _pad: u32,
+    // gathers run per chunk of parents (bindings are size-limited): the chunk's first parent,
+    // its first output Gaussian, and where that output starts in the bound output range
+    in_first: u32,
+    out_first: u32,
+    shift: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 // Decisions (actions[i]); the output count of each is in counts[i] (0 when pruned).
@@ -168,7 +175,8 @@ fn expand(
     }
 }
 
-// out[o, c] = in[src(o), c]; moments of new Gaussians are zero.
+// out[o, c] = in[src(o), c]; moments of new Gaussians are zero. Indices into gin are relative
+// to the chunk's first parent, into gout to its first output.
 @compute @workgroup_size(256)
 fn gather(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -179,13 +187,14 @@ fn gather(
     if e >= C.len {
         return;
     }
-    let o = e / C.stride;
-    let c = e - o * C.stride;
-    var value = gin[src_of[o] * C.stride + c];
+    let ge = C.out_first * C.stride + e;
+    let o = ge / C.stride;
+    let c = ge - o * C.stride;
+    var value = gin[(src_of[o] - C.in_first) * C.stride + c];
     if C.moment != 0u && role_of[o] != ORIGINAL {
         value = 0.0;
     }
-    gout[e] = value;
+    gout[C.shift + e] = value;
 }
 
 // Split children: log(scale / divisor), 3DGS's scaling_inverse_activation(scale / (0.8·N)).
@@ -199,13 +208,14 @@ fn gather_log_scales(
     if e >= C.len {
         return;
     }
-    let o = e / 3u;
-    let c = e - o * 3u;
-    var value = gin[src_of[o] * 3u + c];
+    let ge = C.out_first * 3u + e;
+    let o = ge / 3u;
+    let c = ge - o * 3u;
+    var value = gin[(src_of[o] - C.in_first) * 3u + c];
     if role_of[o] >= CHILD {
         value = value - C.log_div;
     }
-    gout[e] = value;
+    gout[C.shift + e] = value;
 }
 
 fn pcg(v: u32) -> u32 {
@@ -235,6 +245,7 @@ fn normal3(parent: u32, sample: u32) -> vec3<f32> {
 
 // 3DGS build_rotation: rotation matrix of the normalised quaternion (w, x, y, z).
 fn rotation(p: u32) -> mat3x3<f32> {
+    // p: index in the bound chunk
     let q = normalize(vec4<f32>(quats[4u * p], quats[4u * p + 1u], quats[4u * p + 2u], quats[4u * p + 3u]));
     let w = q.x; let x = q.y; let y = q.z; let z = q.w;
     return mat3x3<f32>(
@@ -251,20 +262,24 @@ fn gather_means(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let o = linear_id(wid, nwg, lid);
-    if o >= C.len {
+    let ol = linear_id(wid, nwg, lid);
+    if ol >= C.len {
         return;
     }
+    let o = C.out_first + ol;
+    // global parent index for the random stream (independent of chunking), local for reads
     let p = src_of[o];
-    var mean = vec3<f32>(gin[3u * p], gin[3u * p + 1u], gin[3u * p + 2u]);
+    let pl = p - C.in_first;
+    var mean = vec3<f32>(gin[3u * pl], gin[3u * pl + 1u], gin[3u * pl + 2u]);
     let role = role_of[o];
     if role >= CHILD {
-        let scale = exp(vec3<f32>(log_scales[3u * p], log_scales[3u * p + 1u], log_scales[3u * p + 2u]));
-        mean = mean + rotation(p) * (scale * normal3(p, role - CHILD));
+        let scale = exp(vec3<f32>(log_scales[3u * pl], log_scales[3u * pl + 1u], log_scales[3u * pl + 2u]));
+        mean = mean + rotation(pl) * (scale * normal3(p, role - CHILD));
     }
-    gout[3u * o] = mean.x;
-    gout[3u * o + 1u] = mean.y;
-    gout[3u * o + 2u] = mean.z;
+    let base = C.shift + 3u * ol;
+    gout[base] = mean.x;
+    gout[base + 1u] = mean.y;
+    gout[base + 2u] = mean.z;
 }
 
 // 3DGS reset_opacity: opacity = min(opacity, max) (here in logit space: sigmoid is monotone).

@@ -82,7 +82,10 @@ struct Cfg {
     moment: u32,
     len: u32,
     max_logit: f32,
-    _pad: u32,
+    in_first: u32,
+    out_first: u32,
+    shift: u32,
+    _pad: [u32; 3],
 }
 
 impl Cfg {
@@ -175,16 +178,67 @@ fn expand(gpu: &Gpu, enc: &mut wgpu::CommandEncoder, plan: &Plan, cfg: &Cfg, n_o
     m
 }
 
+/// A range of parents and the range of outputs they map to.
+#[derive(Debug, Clone, Copy)]
+struct Chunk {
+    p0: u32,
+    p1: u32,
+    o0: u32,
+    o1: u32,
+}
+
+/// Splits the parents so every gather binding fits the storage-binding limit (SH arrays of a
+/// million Gaussians exceed e.g. lavapipe's 128 MiB). Needs the scan at each chunk boundary:
+/// one u32 read back per extra chunk.
+fn chunks(gpu: &Gpu, plan: &Plan, n: u32, n_out: u32, samples: u32, k3: u32) -> Result<Vec<Chunk>> {
+    let align = (gpu.info.min_storage_offset_alignment as u64 / 4).max(1);
+    let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size) / 4;
+    let widest = k3.max(4) as u64 * samples.max(2) as u64;
+    // parents per chunk: a multiple of `align` so input offsets stay aligned; the output
+    // binding starts up to `align` elements early
+    let per = (limit.saturating_sub(align) / widest) / align * align;
+    anyhow::ensure!(
+        per > 0,
+        "the storage-binding limit is too small for densification"
+    );
+    let per = per.min(u32::MAX as u64) as u32;
+    let mut out = Vec::new();
+    let mut p0 = 0;
+    let mut o0 = 0;
+    while p0 < n {
+        let p1 = n.min(p0.saturating_add(per));
+        let o1 = if p1 == n {
+            n_out
+        } else {
+            gpu.read_at::<u32>(&plan.offsets, p1 as usize, 1)[0]
+        };
+        out.push(Chunk { p0, p1, o0, o1 });
+        (p0, o0) = (p1, o1);
+    }
+    Ok(out)
+}
+
+/// Elements [start, start+len) of a 4-byte-element buffer.
+fn range(buf: &Buffer, start: u64, len: u64) -> wgpu::BindingResource<'_> {
+    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+        buffer: buf,
+        offset: 4 * start,
+        size: std::num::NonZeroU64::new(4 * len.max(1)),
+    })
+}
+
 /// Everything a gather needs besides the arrays.
 struct Gatherer<'a> {
     gpu: &'a Gpu,
     map: &'a Map,
     cfg: Cfg,
     n_out: u32,
+    chunks: Vec<Chunk>,
 }
 
 impl Gatherer<'_> {
-    /// A new array of `stride` values per output Gaussian; `entry` selects the rule.
+    /// A new array of `stride` values per output Gaussian; `entry` selects the rule; `extra`
+    /// are further per-parent inputs (binding, buffer, stride).
     fn run(
         &self,
         enc: &mut wgpu::CommandEncoder,
@@ -192,38 +246,56 @@ impl Gatherer<'_> {
         input: &Buffer,
         stride: u32,
         moment: bool,
-        extra: &[(u32, &Buffer)],
+        extra: &[(u32, &Buffer, u32)],
     ) -> Buffer {
-        let per_thread = if entry == "gather_means" { 3 } else { 1 };
-        let len = self.n_out * stride / per_thread;
         let out = self
             .gpu
-            .buffer("densified", 4 * (self.n_out * stride) as u64);
-        if len == 0 {
-            return out;
+            .buffer("densified", 4 * self.n_out as u64 * stride as u64);
+        let pipeline = pipeline(self.gpu, entry);
+        let align = (self.gpu.info.min_storage_offset_alignment / 4).max(1);
+        for c in &self.chunks {
+            let outputs = c.o1 - c.o0;
+            if outputs == 0 {
+                continue;
+            }
+            let first = c.o0 * stride;
+            let bind_start = first / align * align;
+            let shift = first - bind_start;
+            // gather_means handles one Gaussian per thread, the others one element
+            let len = if entry == "gather_means" {
+                outputs
+            } else {
+                outputs * stride
+            };
+            let cfg = Cfg {
+                stride,
+                moment: moment as u32,
+                len,
+                in_first: c.p0,
+                out_first: c.o0,
+                shift,
+                ..self.cfg
+            };
+            let u = self.gpu.uniform("densify_cfg", &cfg);
+            let parents = (c.p1 - c.p0) as u64;
+            let mut bindings = vec![
+                (0, u.as_entire_binding()),
+                (8, self.map.src.as_entire_binding()),
+                (9, self.map.role.as_entire_binding()),
+                (
+                    10,
+                    range(input, c.p0 as u64 * stride as u64, parents * stride as u64),
+                ),
+                (
+                    11,
+                    range(&out, bind_start as u64, (shift + outputs * stride) as u64),
+                ),
+            ];
+            for &(b, buf, st) in extra {
+                bindings.push((b, range(buf, c.p0 as u64 * st as u64, parents * st as u64)));
+            }
+            dispatch(self.gpu, enc, &pipeline, &bindings, len.div_ceil(256));
         }
-        let cfg = Cfg {
-            stride,
-            moment: moment as u32,
-            len,
-            ..self.cfg
-        };
-        let u = self.gpu.uniform("densify_cfg", &cfg);
-        let mut bindings = vec![
-            (0, u.as_entire_binding()),
-            (8, self.map.src.as_entire_binding()),
-            (9, self.map.role.as_entire_binding()),
-            (10, input.as_entire_binding()),
-            (11, out.as_entire_binding()),
-        ];
-        bindings.extend(extra.iter().map(|(b, buf)| (*b, buf.as_entire_binding())));
-        dispatch(
-            self.gpu,
-            enc,
-            &pipeline(self.gpu, entry),
-            &bindings,
-            len.div_ceil(256),
-        );
         out
     }
 
@@ -270,14 +342,14 @@ pub fn densify_and_prune(
         *stats = new_stats(gpu, 0);
         return Ok(report);
     }
+    // decide/expand bind whole per-Gaussian arrays; the widest is 16 bytes (quats, not bound
+    // there) so 12 bytes per Gaussian bounds them
+    gpu.check_binding("the densification statistics", 12 * n as u64)?;
     let plan = plan(gpu, splats, stats, &c);
     let n_out = gpu.read_at::<u32>(&plan.offsets, n as usize, 1)[0];
     let totals = gpu.read::<u32>(&plan.totals, 3);
     let k3 = 3 * splats.coeffs();
-    gpu.check_binding(
-        "the densified SH coefficients",
-        4 * n_out as u64 * k3 as u64,
-    )?;
+    let chunks = chunks(gpu, &plan, n, n_out, cfg.split_samples, k3)?;
     let mut enc = gpu.device.create_command_encoder(&Default::default());
     let map = expand(gpu, &mut enc, &plan, &c, n_out);
     let g = Gatherer {
@@ -285,6 +357,7 @@ pub fn densify_and_prune(
         map: &map,
         cfg: c,
         n_out,
+        chunks,
     };
     let means = g.run(
         &mut enc,
@@ -292,7 +365,7 @@ pub fn densify_and_prune(
         &splats.means,
         3,
         false,
-        &[(2, &splats.log_scales), (12, &splats.quats)],
+        &[(2, &splats.log_scales, 3), (12, &splats.quats, 4)],
     );
     let log_scales = g.run(
         &mut enc,
