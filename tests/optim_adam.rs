@@ -223,3 +223,20 @@ fn adam_chunked_dispatch_gives_same_bits() {
     small.info.max_storage_binding = 1 << 16;
     assert!(run(&small) == whole);
 }
+
+#[test]
+fn train_shaders_validate() {
+    for (name, src) in [
+        gsd::train::adam::shader_source(),
+        gsd::splat::densify::shader_source(),
+    ] {
+        let module = naga::front::wgsl::parse_str(src)
+            .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
+        naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::empty(),
+        )
+        .validate(&module)
+        .unwrap_or_else(|e| panic!("{name}: {e:?}"));
+    }
+}
