@@ -315,6 +315,7 @@ impl Gatherer<'_> {
 /// prune faint (and, with `max_screen_size`, oversized) ones from the result. Parameters,
 /// Adam moments (zero for new Gaussians) and `stats` (reset to zero) are replaced by buffers
 /// for the new set. `seed` fixes the split samples: the same inputs give bit-identical outputs.
+/// Gradient buffers sized for the old set must be re-created ([`crate::render::raster::GpuGrads::new`]).
 pub fn densify_and_prune(
     gpu: &Gpu,
     splats: &mut GpuSplats,
@@ -342,8 +343,8 @@ pub fn densify_and_prune(
         *stats = new_stats(gpu, 0);
         return Ok(report);
     }
-    // decide/expand bind whole per-Gaussian arrays; the widest is 16 bytes (quats, not bound
-    // there) so 12 bytes per Gaussian bounds them
+    // Decide and expand bind whole arrays (stats and log-scales: 12 bytes per Gaussian);
+    // only the gathers of the wider arrays are chunked.
     gpu.check_binding("the densification statistics", 12 * n as u64)?;
     let plan = plan(gpu, splats, stats, &c);
     let n_out = gpu.read_at::<u32>(&plan.offsets, n as usize, 1)[0];
