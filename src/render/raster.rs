@@ -194,14 +194,6 @@ fn slice(buf: &Buffer, offset: u64, size: u64) -> BindingResource<'_> {
     })
 }
 
-/// The subgroup backward needs subgroups of ≥ 4 lanes (64 pixels → ≤ 16 partial sums).
-/// `GSD_NO_SUBGROUPS=1` forces the portable kernel.
-fn use_subgroups(gpu: &Gpu) -> bool {
-    gpu.info.subgroups
-        && gpu.info.subgroup_min >= 4
-        && std::env::var_os("GSD_NO_SUBGROUPS").is_none()
-}
-
 pub struct Rasterizer {
     sort: RadixSort,
     scan: Scan,

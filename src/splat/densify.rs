@@ -9,7 +9,6 @@
 
 use crate::gpu::{dispatch, Gpu};
 use crate::render::raster::{new_stats, GpuSplats};
-use crate::render::sort::RadixSort;
 use crate::train::adam::{Adam, Moments};
 use anyhow::Result;
 use wgpu::Buffer;
@@ -144,7 +143,7 @@ fn plan(gpu: &Gpu, splats: &GpuSplats, stats: &Buffer, cfg: &Cfg) -> Plan {
         ],
         n.div_ceil(256),
     );
-    RadixSort::new(gpu).exclusive_scan(gpu, &mut enc, &p.counts, &p.offsets, n);
+    crate::render::sort::exclusive_scan(gpu, &mut enc, &p.counts, &p.offsets, n);
     gpu.queue.submit(Some(enc.finish()));
     p
 }
