@@ -5,7 +5,37 @@
 // run time; on GPUs shuffles are register moves. Hardware subgroup reductions are
 // deterministic on a given adapter, so gradients stay bit-reproducible.
 
-@compute @workgroup_size(64)
+// Pixels per thread: PPT > 1 shares each shuffle and each reduction among PPT pixels; it
+// pays where a subgroup is a CPU SIMD vector (lavapipe); GPUs keep PPT = 1, 64 threads a tile.
+const PPT: u32 = 1u; // specialised by the host (raster.rs) to 1, 2 or 4
+const MAX_PPT: u32 = 4u;
+
+// Forward state of one pixel.
+struct FwdPixel {
+    T: f32,
+    rgb: vec3<f32>,
+    z: f32,
+    last: u32,
+    done: bool,
+}
+
+// One splat composited over one pixel, front to back (branch-free: see rasterize_forward).
+fn composite(p: ptr<function, FwdPixel>, k: u32, xyzo: vec4<f32>, conic: vec3<f32>, color: vec3<f32>, pc: vec2<f32>) {
+    let alpha = splat_alpha(xyzo.xy, conic, xyzo.w, pc).x;
+    let next_t = (*p).T * (1.0 - alpha);
+    let stop = next_t <= T_MIN && !(*p).done;
+    let live = alpha > 0.0 && !(*p).done && !stop;
+    let w = select(0.0, alpha * (*p).T, live);
+    (*p).rgb += w * color;
+    (*p).z += w * xyzo.z;
+    (*p).T = select((*p).T, next_t, live);
+    (*p).last = select((*p).last, k + 1u, live);
+    (*p).done = (*p).done || stop;
+}
+
+// Each thread composites PPT pixels (see the backward); each subgroup walks the tile's list on
+// its own, so there are no workgroup barriers.
+@compute @workgroup_size(64 / PPT)
 fn rasterize_forward_subgroup(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -14,52 +44,59 @@ fn rasterize_forward_subgroup(
     @builtin(subgroup_size) sg_size: u32,
 ) {
     if (linear_group(wid, nwg) >= P.dims.z * P.dims.w) { return; }
-    let t = tile_info(wid, nwg, lid);
-    let pc = vec2<f32>(f32(t.px) + 0.5, f32(t.py) + 0.5);
-    var done = !t.inside;
-    var T = 1.0;
-    var rgb = vec3<f32>(0.0);
-    var z = 0.0;
-    var last_k = t.start;
-    // Each subgroup walks the tile's list on its own: no workgroup barriers.
-    for (var bs = t.start; bs < t.end; bs += sg_size) {
-        if (subgroupAll(done)) { break; }
+    let nthreads = NPIX / PPT;
+    let t0 = tile_info(wid, nwg, lid);
+    var px: array<FwdPixel, MAX_PPT>;
+    var all_done = true;
+    for (var m = 0u; m < PPT; m++) {
+        let t = tile_info(wid, nwg, lid + m * nthreads);
+        px[m].T = 1.0;
+        px[m].last = t0.start;
+        px[m].done = !t.inside;
+        all_done = all_done && px[m].done;
+    }
+    for (var bs = t0.start; bs < t0.end; bs += sg_size) {
+        if (subgroupAll(all_done)) { break; }
         var my_xyzo = vec4<f32>(0.0);
         var my_conic = vec4<f32>(0.0);
         var my_color = vec4<f32>(0.0);
-        if (bs + lane < t.end) {
+        if (bs + lane < t0.end) {
             let g = isect_gauss[isect_vals[bs + lane]];
             my_xyzo = proj[3u * g];
             my_conic = proj[3u * g + 1u];
             my_color = proj[3u * g + 2u];
         }
-        let cnt = min(sg_size, t.end - bs);
+        let cnt = min(sg_size, t0.end - bs);
         for (var j = 0u; j < cnt; j++) {
             let xyzo = subgroupShuffle(my_xyzo, j);
-            let conic = subgroupShuffle(my_conic, j);
-            let color = subgroupShuffle(my_color, j);
-            let alpha = splat_alpha(xyzo.xy, conic.xyz, xyzo.w, pc).x;
-            let next_t = T * (1.0 - alpha);
-            let stop = next_t <= T_MIN && !done;
-            let live = alpha > 0.0 && !done && !stop;
-            let w = select(0.0, alpha * T, live);
-            rgb += w * color.xyz;
-            z += w * xyzo.z;
-            T = select(T, next_t, live);
-            last_k = select(last_k, bs + j + 1u, live);
-            done = done || stop;
+            let conic = subgroupShuffle(my_conic, j).xyz;
+            let color = subgroupShuffle(my_color, j).xyz;
+            for (var m = 0u; m < PPT; m++) {
+                let t = tile_info(wid, nwg, lid + m * nthreads);
+                let pc = vec2<f32>(f32(t.px) + 0.5, f32(t.py) + 0.5);
+                // (a pointer into the array trips naga 30's SPIR-V writer: copy in and out)
+                var p = px[m];
+                composite(&p, bs + j, xyzo, conic, color, pc);
+                px[m] = p;
+            }
         }
+        all_done = true;
+        for (var m = 0u; m < PPT; m++) { all_done = all_done && px[m].done; }
     }
-    if (t.inside) {
-        let pix = t.py * P.dims.x + t.px;
-        let bg = P.background.xyz;
-        out_img[4u * pix] = rgb.x + T * bg.x;
-        out_img[4u * pix + 1u] = rgb.y + T * bg.y;
-        out_img[4u * pix + 2u] = rgb.z + T * bg.z;
-        out_img[4u * pix + 3u] = 1.0 - T;
-        out_depth[pix] = z;
-        final_t[pix] = T;
-        last[pix] = last_k;
+    for (var m = 0u; m < PPT; m++) {
+        let t = tile_info(wid, nwg, lid + m * nthreads);
+        if (t.inside) {
+            let pix = t.py * P.dims.x + t.px;
+            let bg = P.background.xyz;
+            let p = px[m];
+            out_img[4u * pix] = p.rgb.x + p.T * bg.x;
+            out_img[4u * pix + 1u] = p.rgb.y + p.T * bg.y;
+            out_img[4u * pix + 2u] = p.rgb.z + p.T * bg.z;
+            out_img[4u * pix + 3u] = 1.0 - p.T;
+            out_depth[pix] = p.z;
+            final_t[pix] = p.T;
+            last[pix] = p.last;
+        }
     }
 }
 
@@ -68,8 +105,6 @@ fn rasterize_forward_subgroup(
 // ≤ 16 subgroup totals per splat are then added in a fixed order. PPT > 1 divides the number
 // of reductions per (pixel, splat) pair by PPT: it pays where a subgroup is a CPU SIMD vector
 // (lavapipe); GPUs keep PPT = 1 and 64 threads per tile.
-const PPT: u32 = 1u; // specialised by the host (raster.rs) to 1, 2 or 4
-const MAX_PPT: u32 = 4u;
 const SB: u32 = 32u;
 const MAX_SG: u32 = 16u; // 64 pixels / 4 lanes
 var<workgroup> g_slot: array<u32, SB>;

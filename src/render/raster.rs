@@ -33,6 +33,13 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
             "render/rasterize_subgroup",
             format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
         ),
+        (
+            "render/rasterize_subgroup_ppt4",
+            format!(
+                "{COMMON}\n{RASTERIZE}\n{}",
+                RASTERIZE_SG.replace("const PPT: u32 = 1u;", "const PPT: u32 = 4u;")
+            ),
+        ),
     ]
 }
 
@@ -267,6 +274,19 @@ impl Rasterizer {
         }
     }
 
+    /// The subgroup kernels, specialised to this rasterizer's pixels per thread (by text:
+    /// naga 30's SPIR-V writer trips over `override` expressions in these kernels).
+    fn subgroup_pipeline(&self, gpu: &Gpu, entry: &str) -> wgpu::ComputePipeline {
+        let ppt = self.pixels_per_thread(gpu);
+        let src =
+            RASTERIZE_SG.replace("const PPT: u32 = 1u;", &format!("const PPT: u32 = {ppt}u;"));
+        gpu.pipeline(
+            &format!("render/rasterize_subgroup_ppt{ppt}"),
+            &format!("{COMMON}\n{RASTERIZE}\n{src}"),
+            entry,
+        )
+    }
+
     /// Forces the pixels-per-thread of the subgroup backward (1, 2 or 4; tests).
     pub fn with_pixels_per_thread(gpu: &Gpu, ppt: u32) -> Rasterizer {
         assert!(
@@ -398,11 +418,7 @@ impl Rasterizer {
         let emit = gpu.pipeline("render/bin", &bin_src, "emit_intersections");
         let ranges_p = gpu.pipeline("render/bin", &bin_src, "tile_ranges");
         let raster = if self.subgroups(gpu) {
-            gpu.pipeline(
-                "render/rasterize_subgroup",
-                &format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
-                "rasterize_forward_subgroup",
-            )
+            self.subgroup_pipeline(gpu, "rasterize_forward_subgroup")
         } else {
             gpu.pipeline(
                 "render/rasterize",
@@ -564,15 +580,7 @@ impl Rasterizer {
         let tiles = frame.width.div_ceil(RTILE) * frame.height.div_ceil(RTILE);
         let isect_grads = gpu.buffer("isect_grads", 4 * NQ * m);
         let raster = if self.subgroups(gpu) {
-            // specialised by text: naga 30's SPIR-V writer trips over override expressions here
-            let ppt = self.pixels_per_thread(gpu);
-            let src =
-                RASTERIZE_SG.replace("const PPT: u32 = 1u;", &format!("const PPT: u32 = {ppt}u;"));
-            gpu.pipeline(
-                &format!("render/rasterize_subgroup_ppt{ppt}"),
-                &format!("{COMMON}\n{RASTERIZE}\n{src}"),
-                "rasterize_backward_subgroup",
-            )
+            self.subgroup_pipeline(gpu, "rasterize_backward_subgroup")
         } else {
             gpu.pipeline(
                 "render/rasterize",
