@@ -329,6 +329,12 @@ fn chunked_projection_is_identical() {
         Rasterizer::with_chunk_size(&gpu, 512),
     ] {
         let f = r.forward(&gpu, &gs, &cam, &s).unwrap();
+        // with 512-Gaussian chunks the gradients are split in parts of 2048 intersections
+        let m = f.num_intersections;
+        assert!(
+            m > 3 * 2048 && m <= 4 * 2048,
+            "{m} intersections do not span all 4 parts"
+        );
         let g = GpuGrads::new(&gpu, &gs);
         r.backward(&gpu, &gs, &f, &v_img, &v_depth, &g, &new_stats(&gpu, gs.n));
         outs.push((gpu.read::<f32>(&f.img, 4 * px), g.download(&gpu, &gs)));

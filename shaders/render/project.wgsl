@@ -16,7 +16,12 @@
 // backward only
 @group(0) @binding(10) var<storage, read> rank: array<u32>;
 @group(0) @binding(11) var<storage, read> offsets: array<u32>;
-@group(0) @binding(12) var<storage, read> isect_grads: array<f32>;
+// per-intersection partial sums, split over four bindings (each ≤ the storage-binding limit;
+// P.flags.w intersections per part)
+@group(0) @binding(12) var<storage, read> isect_grads0: array<f32>;
+@group(0) @binding(21) var<storage, read> isect_grads1: array<f32>;
+@group(0) @binding(22) var<storage, read> isect_grads2: array<f32>;
+@group(0) @binding(23) var<storage, read> isect_grads3: array<f32>;
 @group(0) @binding(13) var<storage, read_write> v_means: array<f32>;
 @group(0) @binding(14) var<storage, read_write> v_log_scales: array<f32>;
 @group(0) @binding(15) var<storage, read_write> v_quats: array<f32>;
@@ -213,7 +218,16 @@ fn project_backward(
     let r = rank[g];
     var acc: array<f32, 10>;
     for (var k = offsets[r]; k < offsets[r + 1u]; k++) {
-        for (var q = 0u; q < 10u; q++) { acc[q] += isect_grads[10u * k + q]; }
+        let part = k / P.flags.w;
+        let o = 10u * (k % P.flags.w);
+        for (var q = 0u; q < 10u; q++) {
+            switch part {
+                case 0u: { acc[q] += isect_grads0[o + q]; }
+                case 1u: { acc[q] += isect_grads1[o + q]; }
+                case 2u: { acc[q] += isect_grads2[o + q]; }
+                default: { acc[q] += isect_grads3[o + q]; }
+            }
+        }
     }
     let conic = pr1.xyz;
     let opac = pr0.w;

@@ -15,7 +15,11 @@
 // backward only
 @group(0) @binding(9) var<storage, read> v_img: array<f32>;
 @group(0) @binding(10) var<storage, read> v_depth: array<f32>;
-@group(0) @binding(11) var<storage, read_write> isect_grads: array<f32>;
+// per-intersection partial sums, split over four bindings (P.flags.w intersections per part)
+@group(0) @binding(11) var<storage, read_write> isect_grads0: array<f32>;
+@group(0) @binding(14) var<storage, read_write> isect_grads1: array<f32>;
+@group(0) @binding(15) var<storage, read_write> isect_grads2: array<f32>;
+@group(0) @binding(16) var<storage, read_write> isect_grads3: array<f32>;
 @group(0) @binding(12) var<storage, read> final_t_in: array<f32>;
 @group(0) @binding(13) var<storage, read> last_in: array<u32>;
 
@@ -32,6 +36,16 @@ fn splat_alpha(xy: vec2<f32>, conic: vec3<f32>, opac: f32, pc: vec2<f32>) -> vec
     let vis = exp(-sigma);
     let alpha = min(ALPHA_MAX, opac * vis);
     return vec2<f32>(select(alpha, 0.0, sigma < 0.0 || alpha < ALPHA_MIN), vis);
+}
+
+fn write_grad(slot: u32, q: u32, v: f32) {
+    let o = NQ * (slot % P.flags.w) + q;
+    switch slot / P.flags.w {
+        case 0u: { isect_grads0[o] = v; }
+        case 1u: { isect_grads1[o] = v; }
+        case 2u: { isect_grads2[o] = v; }
+        default: { isect_grads3[o] = v; }
+    }
 }
 
 struct TileInfo {
@@ -242,7 +256,7 @@ fn rasterize_backward(
         for (var e = lid; e < cnt * NQ; e += NPIX) {
             var sum = 0.0;
             for (var i = 0u; i < NPIX; i++) { sum += b_part[e * NPIX + i]; }
-            isect_grads[NQ * b_slot[e / NQ] + e % NQ] = sum;
+            write_grad(b_slot[e / NQ], e % NQ, sum);
         }
         workgroupBarrier();
     }

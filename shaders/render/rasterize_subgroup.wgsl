@@ -195,7 +195,7 @@ fn rasterize_backward_subgroup(
             let q = e % NQ;
             var sum = 0.0;
             for (var i = 0u; i < n_sg; i++) { sum += g_part[(j * MAX_SG + i) * NQ + q]; }
-            isect_grads[NQ * g_slot[j] + q] = sum;
+            write_grad(g_slot[j], q, sum);
         }
         workgroupBarrier();
     }

@@ -159,6 +159,7 @@ pub struct Frame {
     /// [H*W]: Σ wᵢ·zᵢ (alpha-weighted camera depth); divide by alpha for the normalised depth.
     pub depth: Buffer,
     pub num_intersections: u32,
+    grads_per_part: u32,
     params: Vec<Buffer>,
     global: Buffer,
     proj: Buffer,
@@ -231,8 +232,9 @@ impl Rasterizer {
         }
     }
 
-    /// Projects in chunks of `gaussians` (a multiple of 256): what happens anyway when the
-    /// per-Gaussian buffers exceed one storage binding; tests use small chunks to check it.
+    /// Projects in chunks of `gaussians` (a multiple of 256) and splits the per-intersection
+    /// gradients into parts of 4×`gaussians`: what happens anyway when buffers exceed one
+    /// storage binding; tests use small chunks to check it.
     pub fn with_chunk_size(gpu: &Gpu, gaussians: u32) -> Rasterizer {
         assert!(
             gaussians > 0 && gaussians % 256 == 0,
@@ -287,6 +289,14 @@ impl Rasterizer {
         )
     }
 
+    /// Intersections per part of the per-intersection gradients (four parts, one binding each).
+    fn grads_per_part(&self, gpu: &Gpu) -> u32 {
+        let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size);
+        self.chunk
+            .map(|c| 4 * c)
+            .unwrap_or((limit / (4 * NQ)).min(u32::MAX as u64) as u32)
+    }
+
     /// Forces the pixels-per-thread of the subgroup backward (1, 2 or 4; tests).
     pub fn with_pixels_per_thread(gpu: &Gpu, ppt: u32) -> Rasterizer {
         assert!(
@@ -332,6 +342,7 @@ impl Rasterizer {
 
     fn params(
         &self,
+        gpu: &Gpu,
         cam: &Camera,
         s: &RenderSettings,
         splats: &GpuSplats,
@@ -354,7 +365,12 @@ impl Rasterizer {
                 s.sh_degree.min(splats.sh_degree),
                 splats.coeffs(),
             ],
-            flags: [s.detach_view_dir as u32, splats.n, 0, 0],
+            flags: [
+                s.detach_view_dir as u32,
+                splats.n,
+                0,
+                self.grads_per_part(gpu),
+            ],
             grid16: [cam.width.div_ceil(TILE), cam.height.div_ceil(TILE), 0, 0],
         }
     }
@@ -395,9 +411,9 @@ impl Rasterizer {
         let chunks = self.chunks(gpu, splats);
         let params: Vec<Buffer> = chunks
             .iter()
-            .map(|&c| gpu.uniform("params", &self.params(cam, s, splats, c)))
+            .map(|&c| gpu.uniform("params", &self.params(gpu, cam, s, splats, c)))
             .collect();
-        let mut gp = self.params(cam, s, splats, (0, splats.n));
+        let mut gp = self.params(gpu, cam, s, splats, (0, splats.n));
         let global = gpu.uniform("params_global", &gp);
 
         let proj = gpu.buffer("proj", 48 * n);
@@ -478,7 +494,14 @@ impl Rasterizer {
         let mut enc = gpu.device.create_command_encoder(&Default::default());
         self.mark(gpu, &mut enc, "readback");
         gpu.check_binding("the intersection list", 4 * m as u64)?;
-        gpu.check_binding("the per-intersection gradients", 4 * NQ * m as u64)?;
+        let grads_per_part = self.grads_per_part(gpu);
+        ensure!(
+            m as u64 <= 4 * grads_per_part as u64,
+            "{m} tile intersections need more than four storage bindings of per-intersection \
+             gradients on {} ({} MiB each); render at a lower resolution or with fewer Gaussians",
+            gpu.info.name,
+            gpu.info.max_storage_binding >> 20
+        );
 
         gp.flags[2] = m;
         gpu.queue.write_buffer(&global, 0, bytemuck::bytes_of(&gp));
@@ -550,6 +573,7 @@ impl Rasterizer {
             img,
             depth,
             num_intersections: m,
+            grads_per_part,
             params,
             global,
             proj,
@@ -578,7 +602,16 @@ impl Rasterizer {
     ) {
         let m = frame.num_intersections as u64;
         let tiles = frame.width.div_ceil(RTILE) * frame.height.div_ceil(RTILE);
-        let isect_grads = gpu.buffer("isect_grads", 4 * NQ * m);
+        // four parts, each within one storage binding
+        let per_part = frame.grads_per_part as u64;
+        let isect_grads: Vec<Buffer> = (0..4u64)
+            .map(|i| {
+                gpu.buffer(
+                    "isect_grads",
+                    4 * NQ * m.saturating_sub(i * per_part).min(per_part),
+                )
+            })
+            .collect();
         let raster = if self.subgroups(gpu) {
             self.subgroup_pipeline(gpu, "rasterize_backward_subgroup")
         } else {
@@ -608,7 +641,10 @@ impl Rasterizer {
                     (4, frame.ranges.as_entire_binding()),
                     (9, v_img.as_entire_binding()),
                     (10, v_depth.as_entire_binding()),
-                    (11, isect_grads.as_entire_binding()),
+                    (11, isect_grads[0].as_entire_binding()),
+                    (14, isect_grads[1].as_entire_binding()),
+                    (15, isect_grads[2].as_entire_binding()),
+                    (16, isect_grads[3].as_entire_binding()),
                     (12, frame.final_t.as_entire_binding()),
                     (13, frame.last.as_entire_binding()),
                 ],
@@ -631,7 +667,10 @@ impl Rasterizer {
                     (5, slice(&splats.sh, k3 * o, k3 * c)),
                     (10, frame.rank.as_entire_binding()),
                     (11, frame.offsets.as_entire_binding()),
-                    (12, isect_grads.as_entire_binding()),
+                    (12, isect_grads[0].as_entire_binding()),
+                    (21, isect_grads[1].as_entire_binding()),
+                    (22, isect_grads[2].as_entire_binding()),
+                    (23, isect_grads[3].as_entire_binding()),
                     (13, slice(&grads.means, 12 * o, 12 * c)),
                     (14, slice(&grads.log_scales, 12 * o, 12 * c)),
                     (15, slice(&grads.quats, 16 * o, 16 * c)),
