@@ -186,6 +186,29 @@ fn quat_vjp(q: vec4<f32>, vR: mat3x3<f32>) -> vec4<f32> {
     return (vu - dot(vu, u) * u) / n;
 }
 
+struct IsectGrad {
+    a: vec4<f32>,
+    b: vec4<f32>,
+    c: vec2<f32>,
+}
+
+fn isect_grad_of(v: array<f32, 10>) -> IsectGrad {
+    return IsectGrad(vec4<f32>(v[0], v[1], v[2], v[3]), vec4<f32>(v[4], v[5], v[6], v[7]), vec2<f32>(v[8], v[9]));
+}
+
+// The ten partial sums of intersection slot k (which of the four parts holds it: P.flags.w).
+fn load_isect_grad(k: u32) -> IsectGrad {
+    let o = 10u * (k % P.flags.w);
+    var v: array<f32, 10>;
+    switch k / P.flags.w {
+        case 0u: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads0[o + q]; } }
+        case 1u: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads1[o + q]; } }
+        case 2u: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads2[o + q]; } }
+        default: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads3[o + q]; } }
+    }
+    return isect_grad_of(v);
+}
+
 fn write_zero_grads(i: u32) {
     for (var c = 0u; c < 3u; c++) {
         v_means[3u * i + c] = 0.0;
@@ -207,28 +230,30 @@ fn project_backward(
     let i = linear_group(wid, nwg) * 256u + lid;
     if (i >= P.counts.x) { return; }
     let g = P.counts.y + i;
-    write_zero_grads(i);
     let pr0 = proj_in[3u * g];
     let pr1 = proj_in[3u * g + 1u];
     let pr2 = proj_in[3u * g + 2u];
     let radius = pr1.w;
-    if (radius <= 0.0) { return; }
+    if (radius <= 0.0) {
+        write_zero_grads(i);
+        return;
+    }
 
     // Sum this Gaussian's per-intersection partial sums in a fixed order (determinism).
     let r = rank[g];
-    var acc: array<f32, 10>;
+    var sa = vec4<f32>(0.0);
+    var sb = vec4<f32>(0.0);
+    var sc = vec2<f32>(0.0);
     for (var k = offsets[r]; k < offsets[r + 1u]; k++) {
-        let part = k / P.flags.w;
-        let o = 10u * (k % P.flags.w);
-        for (var q = 0u; q < 10u; q++) {
-            switch part {
-                case 0u: { acc[q] += isect_grads0[o + q]; }
-                case 1u: { acc[q] += isect_grads1[o + q]; }
-                case 2u: { acc[q] += isect_grads2[o + q]; }
-                default: { acc[q] += isect_grads3[o + q]; }
-            }
-        }
+        let p = load_isect_grad(k);
+        sa += p.a;
+        sb += p.b;
+        sc += p.c;
     }
+    var acc: array<f32, 10>;
+    acc[0] = sa.x; acc[1] = sa.y; acc[2] = sa.z; acc[3] = sa.w;
+    acc[4] = sb.x; acc[5] = sb.y; acc[6] = sb.z; acc[7] = sb.w;
+    acc[8] = sc.x; acc[9] = sc.y;
     let conic = pr1.xyz;
     let opac = pr0.w;
     // σ = ½a·dx² + b·dx·dy + ½c·dy², ∂L/∂σ = −o·s per pixel (s = vis·∂L/∂α)
@@ -325,6 +350,8 @@ fn project_backward(
         v_sh[i * n3 + 3u * k + 1u] = basis[k] * vc.y;
         v_sh[i * n3 + 3u * k + 2u] = basis[k] * vc.z;
     }
+    // coefficients above the active degree get no gradient
+    for (var e = 3u * kmax; e < n3; e++) { v_sh[i * n3 + e] = 0.0; }
     if (P.flags.x == 0u) {
         let v_d = sh_basis_vjp(P.counts.z, d, w);
         v_mean += (v_d - dot(v_d, d) * d) / dn;
