@@ -1,6 +1,7 @@
 //! `cargo bench --bench optim`: one Adam step over all groups and one densify_and_prune, for
 //! degree-3 SH at N = 100K and 1M. Prints `optim op=<adam|densify> n=<N> ms=<median>`
-//! (Adam: 7 runs after 2 warm-ups; densify: 3 runs on fresh copies, after 1 warm-up).
+//! (Adam: median of 15 runs after 2 warm-ups, and
+//! cpu_ms = process CPU time per run; densify: 3 runs on fresh copies, after 1 warm-up).
 
 use gsd::gpu::Gpu;
 use gsd::render::raster::{GpuGrads, GpuSplats};
@@ -9,6 +10,19 @@ use gsd::splat::densify::{densify_and_prune, DensifyConfig};
 use gsd::splat::{sh_coeffs, Splats};
 use gsd::train::adam::{Adam, LearningRates};
 use std::time::Instant;
+
+/// Process CPU time (user + system, all threads: lavapipe's workers included) in ms, from
+/// /proc/self/stat (10 ms ticks); 0 where that file does not exist.
+fn cpu_ms() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // fields after the parenthesised command name; utime and stime are the 14th and 15th
+    let rest = &s[s.rfind(')').map_or(0, |i| i + 2)..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) * 10.0
+}
 
 const EXTENT: f32 = 10.0;
 
@@ -60,8 +74,11 @@ fn bench_adam(gpu: &Gpu, s: &Splats) {
     for _ in 0..2 {
         run();
     }
-    let ms = median((0..7).map(|_| run()).collect());
-    println!("optim op=adam n={} ms={ms:.3}", s.len());
+    let runs = 15;
+    let c0 = cpu_ms();
+    let ms = median((0..runs).map(|_| run()).collect());
+    let cpu = (cpu_ms() - c0) / runs as f64;
+    println!("optim op=adam n={} ms={ms:.3} cpu_ms={cpu:.1}", s.len());
 }
 
 fn bench_densify(gpu: &Gpu, s: &Splats, stats: &[f32]) {
@@ -88,11 +105,15 @@ fn bench_densify(gpu: &Gpu, s: &Splats, stats: &[f32]) {
 fn main() {
     let gpu = Gpu::new(None).expect("a wgpu adapter");
     eprintln!("adapter: {}", gpu.info.name);
+    // OPTIM_BENCH=adam skips densify
+    let adam_only = std::env::var("OPTIM_BENCH").is_ok_and(|v| v == "adam");
     for n in [100_000, 1_000_000] {
         let mut rng = Rng::new(n as u64);
         let s = random_splats(n, &mut rng);
         let stats = random_stats(n, &mut rng);
         bench_adam(&gpu, &s);
-        bench_densify(&gpu, &s, &stats);
+        if !adam_only {
+            bench_densify(&gpu, &s, &stats);
+        }
     }
 }

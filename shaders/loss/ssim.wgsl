@@ -45,6 +45,16 @@ const HALO_PX: u32 = 676u;      // S * S
 const ROWS_PX: u32 = 416u;      // S rows × T columns after the horizontal pass
 const C1: f32 = 0.0001;
 const C2: f32 = 0.0009;
+// Outputs per invocation along a row (horizontal pass) or a column (vertical pass): each
+// invocation keeps the L + 10 inputs of its run in registers instead of reading 11 per output
+// from workgroup memory. L divides T; the text is specialised per adapter (src/loss/mod.rs:
+// 16 on CPU adapters, where every workgroup-memory read is a per-lane gather; 1 elsewhere).
+// Each output sums the same taps in the same order whatever L is.
+const L: u32 = 1u;
+// runs of L per row of T
+const RUNS: u32 = 16u;
+// invocations holding a partial sum after the vertical pass (T * RUNS), a power of two
+const ACTIVE: u32 = 256u;
 
 fn tap(k: u32) -> f32 {
     return P.win[k / 4u][k % 4u];
@@ -62,6 +72,88 @@ fn halo_pixel(i: u32, ox: u32, oy: u32) -> i32 {
     return gy * i32(P.dims.x) + gx;
 }
 
+// The blur helpers take their 11 inputs as array values indexed by constants only, so the
+// runs below keep them in registers (a shift register per run).
+struct HBlur {
+    m: vec4<f32>,
+    mxy: f32,
+}
+
+// Σ_k w_k·(x, y, x², y²)_k and Σ_k w_k·x_k·y_k, in tap order.
+fn hblur(x: array<f32, 11>, y: array<f32, 11>) -> HBlur {
+    var m = vec4<f32>(0.0);
+    var mxy = 0.0;
+    m += tap(0u) * vec4<f32>(x[0], y[0], x[0] * x[0], y[0] * y[0]);
+    mxy += tap(0u) * x[0] * y[0];
+    m += tap(1u) * vec4<f32>(x[1], y[1], x[1] * x[1], y[1] * y[1]);
+    mxy += tap(1u) * x[1] * y[1];
+    m += tap(2u) * vec4<f32>(x[2], y[2], x[2] * x[2], y[2] * y[2]);
+    mxy += tap(2u) * x[2] * y[2];
+    m += tap(3u) * vec4<f32>(x[3], y[3], x[3] * x[3], y[3] * y[3]);
+    mxy += tap(3u) * x[3] * y[3];
+    m += tap(4u) * vec4<f32>(x[4], y[4], x[4] * x[4], y[4] * y[4]);
+    mxy += tap(4u) * x[4] * y[4];
+    m += tap(5u) * vec4<f32>(x[5], y[5], x[5] * x[5], y[5] * y[5]);
+    mxy += tap(5u) * x[5] * y[5];
+    m += tap(6u) * vec4<f32>(x[6], y[6], x[6] * x[6], y[6] * y[6]);
+    mxy += tap(6u) * x[6] * y[6];
+    m += tap(7u) * vec4<f32>(x[7], y[7], x[7] * x[7], y[7] * y[7]);
+    mxy += tap(7u) * x[7] * y[7];
+    m += tap(8u) * vec4<f32>(x[8], y[8], x[8] * x[8], y[8] * y[8]);
+    mxy += tap(8u) * x[8] * y[8];
+    m += tap(9u) * vec4<f32>(x[9], y[9], x[9] * x[9], y[9] * y[9]);
+    mxy += tap(9u) * x[9] * y[9];
+    m += tap(10u) * vec4<f32>(x[10], y[10], x[10] * x[10], y[10] * y[10]);
+    mxy += tap(10u) * x[10] * y[10];
+    return HBlur(m, mxy);
+}
+
+// Σ_k w_k·h_k and Σ_k w_k·hxy_k, in tap order.
+fn vblur(h: array<vec4<f32>, 11>, hxy: array<f32, 11>) -> HBlur {
+    var m = vec4<f32>(0.0);
+    var mxy = 0.0;
+    m += tap(0u) * h[0];
+    mxy += tap(0u) * hxy[0];
+    m += tap(1u) * h[1];
+    mxy += tap(1u) * hxy[1];
+    m += tap(2u) * h[2];
+    mxy += tap(2u) * hxy[2];
+    m += tap(3u) * h[3];
+    mxy += tap(3u) * hxy[3];
+    m += tap(4u) * h[4];
+    mxy += tap(4u) * hxy[4];
+    m += tap(5u) * h[5];
+    mxy += tap(5u) * hxy[5];
+    m += tap(6u) * h[6];
+    mxy += tap(6u) * hxy[6];
+    m += tap(7u) * h[7];
+    mxy += tap(7u) * hxy[7];
+    m += tap(8u) * h[8];
+    mxy += tap(8u) * hxy[8];
+    m += tap(9u) * h[9];
+    mxy += tap(9u) * hxy[9];
+    m += tap(10u) * h[10];
+    mxy += tap(10u) * hxy[10];
+    return HBlur(m, mxy);
+}
+
+// Σ_k w_k·p_k in tap order.
+fn blur3(p: array<vec3<f32>, 11>) -> vec3<f32> {
+    var m = vec3<f32>(0.0);
+    m += tap(0u) * p[0];
+    m += tap(1u) * p[1];
+    m += tap(2u) * p[2];
+    m += tap(3u) * p[3];
+    m += tap(4u) * p[4];
+    m += tap(5u) * p[5];
+    m += tap(6u) * p[6];
+    m += tap(7u) * p[7];
+    m += tap(8u) * p[8];
+    m += tap(9u) * p[9];
+    m += tap(10u) * p[10];
+    return m;
+}
+
 var<workgroup> s_x: array<f32, HALO_PX>;
 var<workgroup> s_y: array<f32, HALO_PX>;
 // horizontally blurred (x, y, x², y²) and xy
@@ -69,22 +161,17 @@ var<workgroup> s_h: array<vec4<f32>, ROWS_PX>;
 var<workgroup> s_hxy: array<f32, ROWS_PX>;
 var<workgroup> s_red: array<vec2<f32>, 256>;
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(256)
 fn ssim_forward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
     let tile = linear_group(wid, nwg);
     if (tile >= P.dims.w) { return; }
     let ox = (tile % P.dims.z) * T;
     let oy = (tile / P.dims.z) * T;
-    let px = ox + lid3.x;
-    let py = oy + lid3.y;
-    let inside = px < P.dims.x && py < P.dims.y;
     let npx = P.dims.x * P.dims.y;
-    let p = py * P.dims.x + px;
     var ssim_sum = 0.0;
     var l1_sum = 0.0;
     for (var c = 0u; c < 3u; c++) {
@@ -101,30 +188,41 @@ fn ssim_forward(
             s_y[i] = yv;
         }
         workgroupBarrier();
-        for (var i = lid; i < ROWS_PX; i += 256u) {
-            let base = (i / T) * S + i % T;
-            var m = vec4<f32>(0.0);
-            var mxy = 0.0;
-            for (var k = 0u; k < TAPS; k++) {
-                let w = tap(k);
-                let a = s_x[base + k];
-                let b = s_y[base + k];
-                m += w * vec4<f32>(a, b, a * a, b * b);
-                mxy += w * a * b;
+        // run i: halo row i / RUNS, output columns (i % RUNS) * L ..+ L
+        for (var i = lid; i < S * RUNS; i += 256u) {
+            let row = i / RUNS;
+            let col0 = (i % RUNS) * L;
+            let base = row * S + col0;
+            // xs[k], ys[k]: halo columns col0 + o + k of this row
+            var xs = array<f32, 11>(0.0, s_x[base + 0u], s_x[base + 1u], s_x[base + 2u], s_x[base + 3u], s_x[base + 4u], s_x[base + 5u], s_x[base + 6u], s_x[base + 7u], s_x[base + 8u], s_x[base + 9u]);
+            var ys = array<f32, 11>(0.0, s_y[base + 0u], s_y[base + 1u], s_y[base + 2u], s_y[base + 3u], s_y[base + 4u], s_y[base + 5u], s_y[base + 6u], s_y[base + 7u], s_y[base + 8u], s_y[base + 9u]);
+            for (var o = 0u; o < L; o++) {
+                xs = array<f32, 11>(xs[1], xs[2], xs[3], xs[4], xs[5], xs[6], xs[7], xs[8], xs[9], xs[10], s_x[base + o + 10u]);
+                ys = array<f32, 11>(ys[1], ys[2], ys[3], ys[4], ys[5], ys[6], ys[7], ys[8], ys[9], ys[10], s_y[base + o + 10u]);
+                let r = hblur(xs, ys);
+                s_h[row * T + col0 + o] = r.m;
+                s_hxy[row * T + col0 + o] = r.mxy;
             }
-            s_h[i] = m;
-            s_hxy[i] = mxy;
         }
         workgroupBarrier();
-        if (inside) {
-            var m = vec4<f32>(0.0);
-            var mxy = 0.0;
-            for (var k = 0u; k < TAPS; k++) {
-                let w = tap(k);
-                let i = (lid3.y + k) * T + lid3.x;
-                m += w * s_h[i];
-                mxy += w * s_hxy[i];
-            }
+        // run lid: output column lid % T, rows (lid / T) * L ..+ L
+        if (lid < ACTIVE) {
+            let cx = lid % T;
+            let cy0 = (lid / T) * L;
+            // hs[k], hxy[k]: rows cy0 + o + k of this column
+            var hs = array<vec4<f32>, 11>(vec4<f32>(0.0), s_h[(cy0 + 0u) * T + cx], s_h[(cy0 + 1u) * T + cx], s_h[(cy0 + 2u) * T + cx], s_h[(cy0 + 3u) * T + cx], s_h[(cy0 + 4u) * T + cx], s_h[(cy0 + 5u) * T + cx], s_h[(cy0 + 6u) * T + cx], s_h[(cy0 + 7u) * T + cx], s_h[(cy0 + 8u) * T + cx], s_h[(cy0 + 9u) * T + cx]);
+            var hxy = array<f32, 11>(0.0, s_hxy[(cy0 + 0u) * T + cx], s_hxy[(cy0 + 1u) * T + cx], s_hxy[(cy0 + 2u) * T + cx], s_hxy[(cy0 + 3u) * T + cx], s_hxy[(cy0 + 4u) * T + cx], s_hxy[(cy0 + 5u) * T + cx], s_hxy[(cy0 + 6u) * T + cx], s_hxy[(cy0 + 7u) * T + cx], s_hxy[(cy0 + 8u) * T + cx], s_hxy[(cy0 + 9u) * T + cx]);
+            for (var o = 0u; o < L; o++) {
+            let cy = cy0 + o;
+            hs = array<vec4<f32>, 11>(hs[1], hs[2], hs[3], hs[4], hs[5], hs[6], hs[7], hs[8], hs[9], hs[10], s_h[(cy + 10u) * T + cx]);
+            hxy = array<f32, 11>(hxy[1], hxy[2], hxy[3], hxy[4], hxy[5], hxy[6], hxy[7], hxy[8], hxy[9], hxy[10], s_hxy[(cy + 10u) * T + cx]);
+            let px = ox + cx;
+            let py = oy + cy;
+            if (px >= P.dims.x || py >= P.dims.y) { continue; }
+            let p = py * P.dims.x + px;
+            let r = vblur(hs, hxy);
+            let m = r.m;
+            let mxy = r.mxy;
             let mx = m.x;
             let my = m.y;
             let a = 2.0 * mx * my + C1;
@@ -134,20 +232,21 @@ fn ssim_forward(
             let inv_cd = 1.0 / (cc * d);
             let s = a * b * inv_cd;
             ssim_sum += s;
-            let centre = (lid3.y + R) * S + lid3.x + R;
+            let centre = (cy + R) * S + cx + R;
             l1_sum += abs(s_x[centre] - s_y[centre]);
             // ∂S/∂E[x], ∂S/∂E[x²], ∂S/∂E[xy] with σx² = E[x²] - μx², σxy = E[xy] - μxμy.
             let d_mu = 2.0 * my * (b - a) * inv_cd + 2.0 * mx * s * (1.0 / d - 1.0 / cc);
             partials[(c * 3u) * npx + p] = d_mu;
             partials[(c * 3u + 1u) * npx + p] = -s / d;
             partials[(c * 3u + 2u) * npx + p] = 2.0 * a * inv_cd;
+            }
         }
         // The next channel overwrites the workgroup arrays.
         workgroupBarrier();
     }
     s_red[lid] = vec2<f32>(ssim_sum, l1_sum);
     workgroupBarrier();
-    for (var step = 128u; step > 0u; step >>= 1u) {
+    for (var step = ACTIVE / 2u; step > 0u; step >>= 1u) {
         if (lid < step) { s_red[lid] += s_red[lid + step]; }
         workgroupBarrier();
     }
@@ -158,22 +257,17 @@ fn ssim_forward(
 var<workgroup> s_p: array<vec3<f32>, HALO_PX>;
 var<workgroup> s_ph: array<vec3<f32>, ROWS_PX>;
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(256)
 fn ssim_backward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
     let tile = linear_group(wid, nwg);
     if (tile >= P.dims.w) { return; }
     let ox = (tile % P.dims.z) * T;
     let oy = (tile / P.dims.z) * T;
-    let px = ox + lid3.x;
-    let py = oy + lid3.y;
-    let inside = px < P.dims.x && py < P.dims.y;
     let npx = P.dims.x * P.dims.y;
-    let p = py * P.dims.x + px;
     let lambda = P.coef.x;
     let inv_n = P.coef.y;
     for (var c = 0u; c < 3u; c++) {
@@ -188,29 +282,39 @@ fn ssim_backward(
             s_p[i] = v;
         }
         workgroupBarrier();
-        for (var i = lid; i < ROWS_PX; i += 256u) {
-            let base = (i / T) * S + i % T;
-            var m = vec3<f32>(0.0);
-            for (var k = 0u; k < TAPS; k++) { m += tap(k) * s_p[base + k]; }
-            s_ph[i] = m;
+        for (var i = lid; i < S * RUNS; i += 256u) {
+            let row = i / RUNS;
+            let col0 = (i % RUNS) * L;
+            let base = row * S + col0;
+            var ps = array<vec3<f32>, 11>(vec3<f32>(0.0), s_p[base + 0u], s_p[base + 1u], s_p[base + 2u], s_p[base + 3u], s_p[base + 4u], s_p[base + 5u], s_p[base + 6u], s_p[base + 7u], s_p[base + 8u], s_p[base + 9u]);
+            for (var o = 0u; o < L; o++) {
+                ps = array<vec3<f32>, 11>(ps[1], ps[2], ps[3], ps[4], ps[5], ps[6], ps[7], ps[8], ps[9], ps[10], s_p[base + o + 10u]);
+                s_ph[row * T + col0 + o] = blur3(ps);
+            }
         }
         workgroupBarrier();
-        if (inside) {
-            var g = vec3<f32>(0.0);
-            for (var k = 0u; k < TAPS; k++) {
-                let i = (lid3.y + k) * T + lid3.x;
-                g += tap(k) * s_ph[i];
-            }
+        if (lid < ACTIVE) {
+            let cx = lid % T;
+            let cy0 = (lid / T) * L;
+            var hs = array<vec3<f32>, 11>(vec3<f32>(0.0), s_ph[(cy0 + 0u) * T + cx], s_ph[(cy0 + 1u) * T + cx], s_ph[(cy0 + 2u) * T + cx], s_ph[(cy0 + 3u) * T + cx], s_ph[(cy0 + 4u) * T + cx], s_ph[(cy0 + 5u) * T + cx], s_ph[(cy0 + 6u) * T + cx], s_ph[(cy0 + 7u) * T + cx], s_ph[(cy0 + 8u) * T + cx], s_ph[(cy0 + 9u) * T + cx]);
+            for (var o = 0u; o < L; o++) {
+            hs = array<vec3<f32>, 11>(hs[1], hs[2], hs[3], hs[4], hs[5], hs[6], hs[7], hs[8], hs[9], hs[10], s_ph[(cy0 + o + 10u) * T + cx]);
+            let px = ox + cx;
+            let py = oy + cy0 + o;
+            if (px >= P.dims.x || py >= P.dims.y) { continue; }
+            let p = py * P.dims.x + px;
+            let g = blur3(hs);
             let x = pred[4u * p + c];
             let y = target_rgb[3u * p + c];
             let d_ssim = g.x + 2.0 * x * g.y + y * g.z;
             // sign(0) = 0, as torch's |x| backward.
             let d_l1 = sign(x - y);
             grad[4u * p + c] = ((1.0 - lambda) * d_l1 - lambda * d_ssim) * inv_n;
+            if (c == 2u) { grad[4u * p + 3u] = 0.0; }
+            }
         }
         workgroupBarrier();
     }
-    if (inside) { grad[4u * p + 3u] = 0.0; }
 }
 
 var<workgroup> s_sum: array<vec2<f32>, 256>;

@@ -30,9 +30,36 @@ const SHADER: &str = "loss/ssim";
 /// Output tile of the SSIM kernels (16×16 pixels per workgroup).
 const TILE: u32 = 16;
 
+/// Outputs per invocation in the SSIM blur passes on CPU adapters (lavapipe): each
+/// workgroup-memory read is a per-lane gather there, and a run of 16 reads 26 inputs per 16
+/// outputs (kept in registers) instead of 11 per output. GPUs keep one output per invocation.
+const CPU_RUN: u32 = 16;
+
 /// The WGSL sources of the loss kernels as compiled, for validation.
 pub fn shader_sources() -> Vec<(&'static str, String)> {
-    vec![(SHADER, SSIM_WGSL.to_string())]
+    vec![
+        (SHADER, specialised(1)),
+        ("loss/ssim_run16", specialised(CPU_RUN)),
+    ]
+}
+
+/// The SSIM source with `run` outputs per invocation (a power of two dividing the tile).
+fn specialised(run: u32) -> String {
+    assert!(
+        run.is_power_of_two() && TILE % run == 0,
+        "SSIM run length {run} must be a power of two dividing {TILE}"
+    );
+    let runs = TILE / run;
+    let mut src = SSIM_WGSL.to_string();
+    for (from, to) in [
+        ("const L: u32 = 1u;", format!("const L: u32 = {run}u;")),
+        ("const RUNS: u32 = 16u;", format!("const RUNS: u32 = {runs}u;")),
+        ("const ACTIVE: u32 = 256u;", format!("const ACTIVE: u32 = {}u;", TILE * runs)),
+    ] {
+        assert!(src.contains(from), "ssim.wgsl: {from} not found");
+        src = src.replacen(from, &to, 1);
+    }
+    src
 }
 
 #[repr(C)]
@@ -106,10 +133,19 @@ struct Scratch {
 
 impl PhotometricLoss {
     pub fn new(gpu: &Gpu) -> PhotometricLoss {
+        let run = if gpu.info.device_type == "Cpu" { CPU_RUN } else { 1 };
+        PhotometricLoss::with_run(gpu, run)
+    }
+
+    /// As [`Self::new`] with `run` outputs per invocation in the blur passes (1, 2, 4, 8 or
+    /// 16); every choice gives the same per-pixel arithmetic. For tests and benchmarks.
+    pub fn with_run(gpu: &Gpu, run: u32) -> PhotometricLoss {
+        let src = specialised(run);
+        let name = format!("{SHADER}_run{run}");
         PhotometricLoss {
-            forward: gpu.pipeline(SHADER, SSIM_WGSL, "ssim_forward"),
-            backward: gpu.pipeline(SHADER, SSIM_WGSL, "ssim_backward"),
-            reduce: gpu.pipeline(SHADER, SSIM_WGSL, "loss_reduce"),
+            forward: gpu.pipeline(&name, &src, "ssim_forward"),
+            backward: gpu.pipeline(&name, &src, "ssim_backward"),
+            reduce: gpu.pipeline(&name, &src, "loss_reduce"),
             scratch: Mutex::new(None),
         }
     }
@@ -238,4 +274,50 @@ pub fn l1_ssim_loss(
     lambda: f32,
 ) -> Result<LossOutput> {
     PhotometricLoss::new(gpu).forward_backward(gpu, enc, pred, target, width, height, lambda)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+                (s >> 8) as f32 / (1u32 << 24) as f32
+            })
+            .collect()
+    }
+
+    /// Every run length gives the same gradient and loss (up to rounding of the sums), on
+    /// image sizes that leave partial tiles and partial runs.
+    #[test]
+    fn run_lengths_agree() {
+        let gpu = Gpu::new(None).expect("a wgpu adapter");
+        for (w, h) in [(37u32, 29u32), (16, 16), (50, 7)] {
+            let px = (w * h) as usize;
+            let pred = gpu.buffer_from("pred", &image(4 * px, w));
+            let target = gpu.buffer_from("target", &image(3 * px, h + 100));
+            let run = |r: u32| {
+                let loss = PhotometricLoss::with_run(&gpu, r);
+                let out = LossOutput::new(&gpu, w, h);
+                let mut enc = gpu.device.create_command_encoder(&Default::default());
+                loss.forward_backward_into(&gpu, &mut enc, &pred, &target, DEFAULT_LAMBDA, &out)
+                    .unwrap();
+                gpu.queue.submit(Some(enc.finish()));
+                (read_loss(&gpu, &out), gpu.read::<f32>(&out.grad, 4 * px))
+            };
+            let (l1, g1) = run(1);
+            let scale = g1.iter().fold(0f32, |a, &b| a.max(b.abs()));
+            for r in [2, 4, 8, 16] {
+                let (l, g) = run(r);
+                for (a, b) in [(l.loss, l1.loss), (l.l1, l1.l1), (l.ssim, l1.ssim)] {
+                    assert!((a - b).abs() <= 1e-6 * b.abs(), "{w}x{h} run {r}: {a} vs {b}");
+                }
+                let worst = g.iter().zip(&g1).fold(0f32, |a, (x, y)| a.max((x - y).abs()));
+                assert!(worst <= 1e-6 * scale, "{w}x{h} run {r}: gradient off by {worst}");
+            }
+        }
+    }
 }

@@ -108,9 +108,20 @@ struct AdamParams {
     eps: f32,
     bc2_sqrt: f32,
     len: u32,
+    first: u32,
+    phase: u32,
     period: u32,
     dc_len: u32,
-    _pad: u32,
+    _pad: [u32; 3],
+}
+
+/// The kernel source with the group's DC/rest pattern as constants.
+fn specialised(period: u32, dc_len: u32) -> String {
+    let src = ADAM
+        .replacen("const PERIOD: u32 = 1u;", &format!("const PERIOD: u32 = {period}u;"), 1)
+        .replacen("const DC_LEN: u32 = 1u;", &format!("const DC_LEN: u32 = {dc_len}u;"), 1);
+    debug_assert!(period == 1 || src != ADAM, "adam.wgsl: PERIOD/DC_LEN lines not found");
+    src
 }
 
 /// One parameter group as the kernel sees it.
@@ -153,9 +164,8 @@ impl Adam {
     ) {
         assert_eq!(splats.n, self.n, "Adam state sized for another splat count");
         self.step += 1;
-        let pipeline = gpu.pipeline("train/adam", ADAM, "adam_step");
         for g in self.groups(splats, grads, lr) {
-            self.dispatch_group(gpu, enc, &pipeline, &g);
+            self.dispatch_group(gpu, enc, &g);
         }
     }
 
@@ -226,17 +236,32 @@ impl Adam {
     }
 
     /// Dispatches one group in chunks that fit the storage-binding limit; chunks start on a
-    /// multiple of the group's period so the DC/rest pattern stays aligned.
-    fn dispatch_group(
-        &self,
-        gpu: &Gpu,
-        enc: &mut wgpu::CommandEncoder,
-        pipeline: &wgpu::ComputePipeline,
-        g: &Group,
-    ) {
+    /// multiple of the group's period so the DC/rest pattern stays aligned. Each chunk is one
+    /// dispatch of four elements per invocation and, for the last len % 4 elements, one of one.
+    fn dispatch_group(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, g: &Group) {
+        let name = format!("train/adam_p{}_d{}", g.period, g.dc_len);
+        let src = specialised(g.period, g.dc_len);
+        let vec4 = gpu.pipeline(&name, &src, "adam_step4");
+        let tail = gpu.pipeline(&name, &src, "adam_step");
         let t = self.step as f64;
         let bc1 = 1.0 - self.beta1.powf(t);
         let bc2 = 1.0 - self.beta2.powf(t);
+        let params = |len: u64, first: u64, phase: u64| AdamParams {
+            step_a: (g.lr_a as f64 / bc1) as f32,
+            step_b: (g.lr_b as f64 / bc1) as f32,
+            beta1: self.beta1 as f32,
+            beta2: self.beta2 as f32,
+            one_minus_beta1: (1.0 - self.beta1) as f32,
+            one_minus_beta2: (1.0 - self.beta2) as f32,
+            eps: self.eps as f32,
+            bc2_sqrt: bc2.sqrt() as f32,
+            len: len as u32,
+            first: first as u32,
+            phase: phase as u32,
+            period: g.period,
+            dc_len: g.dc_len,
+            _pad: [0; 3],
+        };
         // 64 elements = 256 bytes keeps binding offsets aligned.
         let unit = 64 * g.period as u64;
         let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size) / 4;
@@ -244,34 +269,46 @@ impl Adam {
         let mut start = 0;
         while start < g.len {
             let len = chunk.min(g.len - start);
-            let p = AdamParams {
-                step_a: (g.lr_a as f64 / bc1) as f32,
-                step_b: (g.lr_b as f64 / bc1) as f32,
-                beta1: self.beta1 as f32,
-                beta2: self.beta2 as f32,
-                one_minus_beta1: (1.0 - self.beta1) as f32,
-                one_minus_beta2: (1.0 - self.beta2) as f32,
-                eps: self.eps as f32,
-                bc2_sqrt: bc2.sqrt() as f32,
-                len: len as u32,
-                period: g.period,
-                dc_len: g.dc_len,
-                _pad: 0,
-            };
-            let u = gpu.uniform("adam_params", &p);
-            dispatch(
-                gpu,
-                enc,
-                pipeline,
-                &[
-                    (0, u.as_entire_binding()),
-                    (1, range(g.param, start, len)),
-                    (2, range(g.grad, start, len)),
-                    (3, range(g.m, start, len)),
-                    (4, range(g.v, start, len)),
-                ],
-                len.div_ceil(256) as u32,
-            );
+            let whole = len / 4 * 4;
+            if whole > 0 {
+                let u = gpu.uniform("adam_params", &params(whole / 4, 0, 0));
+                dispatch(
+                    gpu,
+                    enc,
+                    &vec4,
+                    &[
+                        (0, u.as_entire_binding()),
+                        (5, range(g.param, start, whole)),
+                        (6, range(g.grad, start, whole)),
+                        (7, range(g.m, start, whole)),
+                        (8, range(g.v, start, whole)),
+                    ],
+                    (whole / 4).div_ceil(256) as u32,
+                );
+            }
+            if whole < len {
+                // bind from the aligned element at or below the tail
+                let first = start + whole;
+                let base = first / 64 * 64;
+                let n = start + len - base;
+                let u = gpu.uniform(
+                    "adam_params",
+                    &params(n, first - base, (base - start) % g.period as u64),
+                );
+                dispatch(
+                    gpu,
+                    enc,
+                    &tail,
+                    &[
+                        (0, u.as_entire_binding()),
+                        (1, range(g.param, base, n)),
+                        (2, range(g.grad, base, n)),
+                        (3, range(g.m, base, n)),
+                        (4, range(g.v, base, n)),
+                    ],
+                    1,
+                );
+            }
             start += len;
         }
     }
@@ -332,4 +369,96 @@ pub fn exp_lr(step: u32, total: u32, lr_init: f32, lr_final: f32) -> f32 {
     };
     let (a, b) = (lr_init as f64, lr_final as f64);
     (a.ln() * (1.0 - t) + b.ln() * t).exp() as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+    use crate::splat::sh_coeffs;
+
+    fn random_splats(rng: &mut Rng, n: usize, sh_degree: u32) -> Splats {
+        let k = sh_coeffs(sh_degree);
+        let mut v = |len: usize| (0..len).map(|_| rng.normal()).collect::<Vec<f32>>();
+        Splats {
+            means: v(3 * n),
+            log_scales: v(3 * n),
+            quats: v(4 * n),
+            opacities: v(n),
+            sh: v(3 * k * n),
+            sh_degree,
+        }
+    }
+
+    /// Group lengths that are not multiples of 4 (the scalar tail after the vec4 dispatch),
+    /// with and without chunking, against the kernel's arithmetic in f32 on the CPU.
+    #[test]
+    fn tails_and_chunks_match_f32_reference() {
+        const LR: LearningRates = LearningRates {
+            means: 1.6e-4,
+            sh_dc: 2.5e-3,
+            sh_rest: 1.25e-4,
+            opacities: 0.05,
+            log_scales: 5e-3,
+            quats: 1e-3,
+        };
+        for (n, deg, small) in [(7, 2, false), (1, 0, false), (2001, 2, true), (333, 3, true)] {
+            let mut gpu = Gpu::new(None).expect("a wgpu adapter");
+            if small {
+                gpu.info.max_storage_binding = 1 << 16;
+            }
+            let mut rng = Rng::new(n as u64 + deg as u64);
+            let s = random_splats(&mut rng, n, deg);
+            let g = random_splats(&mut rng, n, deg);
+            let gs = GpuSplats::upload(&gpu, &s).unwrap();
+            let grads = GpuGrads::new(&gpu, &gs);
+            for (buf, data) in [
+                (&grads.means, &g.means),
+                (&grads.log_scales, &g.log_scales),
+                (&grads.quats, &g.quats),
+                (&grads.opacities, &g.opacities),
+                (&grads.sh, &g.sh),
+            ] {
+                gpu.queue.write_buffer(buf, 0, bytemuck::cast_slice(data));
+            }
+            let mut adam = Adam::new(&gpu, &gs);
+            let steps = 3;
+            let mut enc = gpu.device.create_command_encoder(&Default::default());
+            for _ in 0..steps {
+                adam.step(&gpu, &mut enc, &gs, &grads, &LR);
+            }
+            gpu.queue.submit(Some(enc.finish()));
+            let got = gs.download(&gpu);
+            let state = adam.download(&gpu);
+
+            let k3 = 3 * sh_coeffs(deg);
+            let groups: [(&[f32], &[f32], &[f32], &[f32], &[f32], Box<dyn Fn(usize) -> f32>); 5] = [
+                (&s.means, &g.means, &got.means, &state.m.means, &state.v.means, Box::new(|_| LR.means)),
+                (&s.log_scales, &g.log_scales, &got.log_scales, &state.m.log_scales, &state.v.log_scales, Box::new(|_| LR.log_scales)),
+                (&s.quats, &g.quats, &got.quats, &state.m.quats, &state.v.quats, Box::new(|_| LR.quats)),
+                (&s.opacities, &g.opacities, &got.opacities, &state.m.opacities, &state.v.opacities, Box::new(|_| LR.opacities)),
+                (&s.sh, &g.sh, &got.sh, &state.m.sh, &state.v.sh, Box::new(move |i| if i % k3 < 3 { LR.sh_dc } else { LR.sh_rest })),
+            ];
+            for (gi, (p0, gr, p_gpu, m_gpu, v_gpu, lr)) in groups.iter().enumerate() {
+                for i in 0..p0.len() {
+                    let (mut p, mut m, mut v) = (p0[i], 0f32, 0f32);
+                    for t in 1..=steps {
+                        let bc1 = 1.0 - 0.9f64.powf(t as f64);
+                        let bc2 = 1.0 - 0.999f64.powf(t as f64);
+                        let gv = gr[i];
+                        m += (1.0 - 0.9f64) as f32 * (gv - m);
+                        v = v * 0.999f32 + (1.0 - 0.999f64) as f32 * (gv * gv);
+                        let denom = v.sqrt() / bc2.sqrt() as f32 + 1e-15f32;
+                        p -= (lr(i) as f64 / bc1) as f32 * (m / denom);
+                    }
+                    let close = |a: f32, b: f32| (a - b).abs() <= 1e-6 * b.abs().max(1e-3);
+                    assert!(
+                        close(p_gpu[i], p) && close(m_gpu[i], m) && close(v_gpu[i], v),
+                        "n={n} deg={deg} group {gi} element {i}: gpu ({}, {}, {}) cpu ({p}, {m}, {v})",
+                        p_gpu[i], m_gpu[i], v_gpu[i]
+                    );
+                }
+            }
+        }
+    }
 }
