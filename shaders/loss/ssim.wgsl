@@ -25,15 +25,16 @@ struct LossParams {
 @group(0) @binding(1) var<storage, read> pred: array<f32>;
 // [H*W*3] target rgb
 @group(0) @binding(2) var<storage, read> target_rgb: array<f32>;
-// [9 * H*W] planar: (channel * 3 + k) * H*W + pixel, k = ∂S/∂E[x], ∂S/∂E[x²], ∂S/∂E[xy]
-@group(0) @binding(3) var<storage, read_write> partials: array<f32>;
+// [3 * H*W] channel * H*W + pixel: (∂S/∂E[x], ∂S/∂E[x²], ∂S/∂E[xy], 0) (one vec4 access
+// instead of three scalar ones: on CPU adapters each access is a loop over the lanes)
+@group(0) @binding(3) var<storage, read_write> partials: array<vec4<f32>>;
 // [tiles] per-tile (Σ SSIM, Σ |x - y|)
 @group(0) @binding(4) var<storage, read_write> tile_sums: array<vec2<f32>>;
 // [H*W*4] ∂L/∂pred, 0 in the alpha slot
 @group(0) @binding(5) var<storage, read_write> grad: array<f32>;
 // [4] loss, L1, SSIM, 0
 @group(0) @binding(6) var<storage, read_write> loss_out: array<f32>;
-@group(0) @binding(7) var<storage, read> partials_in: array<f32>;
+@group(0) @binding(7) var<storage, read> partials_in: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read> tile_sums_in: array<vec2<f32>>;
 
 const T: u32 = 16u;
@@ -79,32 +80,32 @@ struct HBlur {
     mxy: f32,
 }
 
-// Σ_k w_k·(x, y, x², y²)_k and Σ_k w_k·x_k·y_k, in tap order.
-fn hblur(x: array<f32, 11>, y: array<f32, 11>) -> HBlur {
+// Σ_k w_k·(x, y, x², y²)_k and Σ_k w_k·x_k·y_k, in tap order; xy[k] = (x_k, y_k).
+fn hblur(xy: array<vec2<f32>, 11>) -> HBlur {
     var m = vec4<f32>(0.0);
     var mxy = 0.0;
-    m += tap(0u) * vec4<f32>(x[0], y[0], x[0] * x[0], y[0] * y[0]);
-    mxy += tap(0u) * x[0] * y[0];
-    m += tap(1u) * vec4<f32>(x[1], y[1], x[1] * x[1], y[1] * y[1]);
-    mxy += tap(1u) * x[1] * y[1];
-    m += tap(2u) * vec4<f32>(x[2], y[2], x[2] * x[2], y[2] * y[2]);
-    mxy += tap(2u) * x[2] * y[2];
-    m += tap(3u) * vec4<f32>(x[3], y[3], x[3] * x[3], y[3] * y[3]);
-    mxy += tap(3u) * x[3] * y[3];
-    m += tap(4u) * vec4<f32>(x[4], y[4], x[4] * x[4], y[4] * y[4]);
-    mxy += tap(4u) * x[4] * y[4];
-    m += tap(5u) * vec4<f32>(x[5], y[5], x[5] * x[5], y[5] * y[5]);
-    mxy += tap(5u) * x[5] * y[5];
-    m += tap(6u) * vec4<f32>(x[6], y[6], x[6] * x[6], y[6] * y[6]);
-    mxy += tap(6u) * x[6] * y[6];
-    m += tap(7u) * vec4<f32>(x[7], y[7], x[7] * x[7], y[7] * y[7]);
-    mxy += tap(7u) * x[7] * y[7];
-    m += tap(8u) * vec4<f32>(x[8], y[8], x[8] * x[8], y[8] * y[8]);
-    mxy += tap(8u) * x[8] * y[8];
-    m += tap(9u) * vec4<f32>(x[9], y[9], x[9] * x[9], y[9] * y[9]);
-    mxy += tap(9u) * x[9] * y[9];
-    m += tap(10u) * vec4<f32>(x[10], y[10], x[10] * x[10], y[10] * y[10]);
-    mxy += tap(10u) * x[10] * y[10];
+    m += tap(0u) * vec4<f32>(xy[0].x, xy[0].y, xy[0].x * xy[0].x, xy[0].y * xy[0].y);
+    mxy += tap(0u) * xy[0].x * xy[0].y;
+    m += tap(1u) * vec4<f32>(xy[1].x, xy[1].y, xy[1].x * xy[1].x, xy[1].y * xy[1].y);
+    mxy += tap(1u) * xy[1].x * xy[1].y;
+    m += tap(2u) * vec4<f32>(xy[2].x, xy[2].y, xy[2].x * xy[2].x, xy[2].y * xy[2].y);
+    mxy += tap(2u) * xy[2].x * xy[2].y;
+    m += tap(3u) * vec4<f32>(xy[3].x, xy[3].y, xy[3].x * xy[3].x, xy[3].y * xy[3].y);
+    mxy += tap(3u) * xy[3].x * xy[3].y;
+    m += tap(4u) * vec4<f32>(xy[4].x, xy[4].y, xy[4].x * xy[4].x, xy[4].y * xy[4].y);
+    mxy += tap(4u) * xy[4].x * xy[4].y;
+    m += tap(5u) * vec4<f32>(xy[5].x, xy[5].y, xy[5].x * xy[5].x, xy[5].y * xy[5].y);
+    mxy += tap(5u) * xy[5].x * xy[5].y;
+    m += tap(6u) * vec4<f32>(xy[6].x, xy[6].y, xy[6].x * xy[6].x, xy[6].y * xy[6].y);
+    mxy += tap(6u) * xy[6].x * xy[6].y;
+    m += tap(7u) * vec4<f32>(xy[7].x, xy[7].y, xy[7].x * xy[7].x, xy[7].y * xy[7].y);
+    mxy += tap(7u) * xy[7].x * xy[7].y;
+    m += tap(8u) * vec4<f32>(xy[8].x, xy[8].y, xy[8].x * xy[8].x, xy[8].y * xy[8].y);
+    mxy += tap(8u) * xy[8].x * xy[8].y;
+    m += tap(9u) * vec4<f32>(xy[9].x, xy[9].y, xy[9].x * xy[9].x, xy[9].y * xy[9].y);
+    mxy += tap(9u) * xy[9].x * xy[9].y;
+    m += tap(10u) * vec4<f32>(xy[10].x, xy[10].y, xy[10].x * xy[10].x, xy[10].y * xy[10].y);
+    mxy += tap(10u) * xy[10].x * xy[10].y;
     return HBlur(m, mxy);
 }
 
@@ -154,8 +155,8 @@ fn blur3(p: array<vec3<f32>, 11>) -> vec3<f32> {
     return m;
 }
 
-var<workgroup> s_x: array<f32, HALO_PX>;
-var<workgroup> s_y: array<f32, HALO_PX>;
+// (x, y) of the halo
+var<workgroup> s_xy: array<vec2<f32>, HALO_PX>;
 // horizontally blurred (x, y, x², y²) and xy
 var<workgroup> s_h: array<vec4<f32>, ROWS_PX>;
 var<workgroup> s_hxy: array<f32, ROWS_PX>;
@@ -184,8 +185,7 @@ fn ssim_forward(
                 xv = pred[4u * u32(q) + c];
                 yv = target_rgb[3u * u32(q) + c];
             }
-            s_x[i] = xv;
-            s_y[i] = yv;
+            s_xy[i] = vec2<f32>(xv, yv);
         }
         workgroupBarrier();
         // run i: halo row i / RUNS, output columns (i % RUNS) * L ..+ L
@@ -193,13 +193,11 @@ fn ssim_forward(
             let row = i / RUNS;
             let col0 = (i % RUNS) * L;
             let base = row * S + col0;
-            // xs[k], ys[k]: halo columns col0 + o + k of this row
-            var xs = array<f32, 11>(0.0, s_x[base + 0u], s_x[base + 1u], s_x[base + 2u], s_x[base + 3u], s_x[base + 4u], s_x[base + 5u], s_x[base + 6u], s_x[base + 7u], s_x[base + 8u], s_x[base + 9u]);
-            var ys = array<f32, 11>(0.0, s_y[base + 0u], s_y[base + 1u], s_y[base + 2u], s_y[base + 3u], s_y[base + 4u], s_y[base + 5u], s_y[base + 6u], s_y[base + 7u], s_y[base + 8u], s_y[base + 9u]);
+            // xys[k]: halo column col0 + o + k of this row
+            var xys = array<vec2<f32>, 11>(vec2<f32>(0.0), s_xy[base + 0u], s_xy[base + 1u], s_xy[base + 2u], s_xy[base + 3u], s_xy[base + 4u], s_xy[base + 5u], s_xy[base + 6u], s_xy[base + 7u], s_xy[base + 8u], s_xy[base + 9u]);
             for (var o = 0u; o < L; o++) {
-                xs = array<f32, 11>(xs[1], xs[2], xs[3], xs[4], xs[5], xs[6], xs[7], xs[8], xs[9], xs[10], s_x[base + o + 10u]);
-                ys = array<f32, 11>(ys[1], ys[2], ys[3], ys[4], ys[5], ys[6], ys[7], ys[8], ys[9], ys[10], s_y[base + o + 10u]);
-                let r = hblur(xs, ys);
+                xys = array<vec2<f32>, 11>(xys[1], xys[2], xys[3], xys[4], xys[5], xys[6], xys[7], xys[8], xys[9], xys[10], s_xy[base + o + 10u]);
+                let r = hblur(xys);
                 s_h[row * T + col0 + o] = r.m;
                 s_hxy[row * T + col0 + o] = r.mxy;
             }
@@ -233,12 +231,11 @@ fn ssim_forward(
             let s = a * b * inv_cd;
             ssim_sum += s;
             let centre = (cy + R) * S + cx + R;
-            l1_sum += abs(s_x[centre] - s_y[centre]);
+            let xy = s_xy[centre];
+            l1_sum += abs(xy.x - xy.y);
             // ∂S/∂E[x], ∂S/∂E[x²], ∂S/∂E[xy] with σx² = E[x²] - μx², σxy = E[xy] - μxμy.
             let d_mu = 2.0 * my * (b - a) * inv_cd + 2.0 * mx * s * (1.0 / d - 1.0 / cc);
-            partials[(c * 3u) * npx + p] = d_mu;
-            partials[(c * 3u + 1u) * npx + p] = -s / d;
-            partials[(c * 3u + 2u) * npx + p] = 2.0 * a * inv_cd;
+            partials[c * npx + p] = vec4<f32>(d_mu, -s / d, 2.0 * a * inv_cd, 0.0);
             }
         }
         // The next channel overwrites the workgroup arrays.
@@ -276,8 +273,7 @@ fn ssim_backward(
             let q = halo_pixel(i, ox, oy);
             var v = vec3<f32>(0.0);
             if (q >= 0) {
-                let j = c * 3u * npx + u32(q);
-                v = vec3<f32>(partials_in[j], partials_in[j + npx], partials_in[j + 2u * npx]);
+                v = partials_in[c * npx + u32(q)].xyz;
             }
             s_p[i] = v;
         }

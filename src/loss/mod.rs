@@ -187,7 +187,7 @@ impl PhotometricLoss {
             pred.size(),
             target.size()
         );
-        gpu.check_binding("the SSIM partials", 36 * pixels)?;
+        gpu.check_binding("the SSIM partials", 48 * pixels)?;
         gpu.check_binding("the loss gradient", 16 * pixels)?;
         let tiles_x = w.div_ceil(TILE);
         let tiles = tiles_x * h.div_ceil(TILE);
@@ -197,7 +197,7 @@ impl PhotometricLoss {
             *scratch = Some(Scratch {
                 width: w,
                 height: h,
-                partials: gpu.buffer("ssim_partials", 36 * pixels),
+                partials: gpu.buffer("ssim_partials", 48 * pixels),
                 tile_sums: gpu.buffer("ssim_tile_sums", 8 * tiles as u64),
             });
         }
