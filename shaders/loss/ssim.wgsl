@@ -56,6 +56,10 @@ const L: u32 = 1u;
 const RUNS: u32 = 16u;
 // invocations holding a partial sum after the vertical pass (T * RUNS), a power of two
 const ACTIVE: u32 = 256u;
+// invocations per workgroup of ssim_forward and ssim_backward: max(ACTIVE, 32) (the
+// horizontal pass has 26 runs at L = 16); fewer idle lanes to switch at each barrier on CPU
+// adapters
+const WG: u32 = 256u;
 
 fn tap(k: u32) -> f32 {
     return P.win[k / 4u][k % 4u];
@@ -160,9 +164,9 @@ var<workgroup> s_xy: array<vec2<f32>, HALO_PX>;
 // horizontally blurred (x, y, x², y²) and xy
 var<workgroup> s_h: array<vec4<f32>, ROWS_PX>;
 var<workgroup> s_hxy: array<f32, ROWS_PX>;
-var<workgroup> s_red: array<vec2<f32>, 256>;
+var<workgroup> s_red: array<vec2<f32>, WG>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn ssim_forward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -177,7 +181,7 @@ fn ssim_forward(
     var l1_sum = 0.0;
     for (var c = 0u; c < 3u; c++) {
         // Zero padding: cells outside the image hold 0, so all five products are 0 there.
-        for (var i = lid; i < HALO_PX; i += 256u) {
+        for (var i = lid; i < HALO_PX; i += WG) {
             let q = halo_pixel(i, ox, oy);
             var xv = 0.0;
             var yv = 0.0;
@@ -189,7 +193,7 @@ fn ssim_forward(
         }
         workgroupBarrier();
         // run i: halo row i / RUNS, output columns (i % RUNS) * L ..+ L
-        for (var i = lid; i < S * RUNS; i += 256u) {
+        for (var i = lid; i < S * RUNS; i += WG) {
             let row = i / RUNS;
             let col0 = (i % RUNS) * L;
             let base = row * S + col0;
@@ -254,7 +258,7 @@ fn ssim_forward(
 var<workgroup> s_p: array<vec3<f32>, HALO_PX>;
 var<workgroup> s_ph: array<vec3<f32>, ROWS_PX>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn ssim_backward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -269,7 +273,7 @@ fn ssim_backward(
     let inv_n = P.coef.y;
     for (var c = 0u; c < 3u; c++) {
         // Partials are 0 outside the image: the map is same-size, so those pixels don't exist.
-        for (var i = lid; i < HALO_PX; i += 256u) {
+        for (var i = lid; i < HALO_PX; i += WG) {
             let q = halo_pixel(i, ox, oy);
             var v = vec3<f32>(0.0);
             if (q >= 0) {
@@ -278,7 +282,7 @@ fn ssim_backward(
             s_p[i] = v;
         }
         workgroupBarrier();
-        for (var i = lid; i < S * RUNS; i += 256u) {
+        for (var i = lid; i < S * RUNS; i += WG) {
             let row = i / RUNS;
             let col0 = (i % RUNS) * L;
             let base = row * S + col0;

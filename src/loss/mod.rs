@@ -55,6 +55,7 @@ fn specialised(run: u32) -> String {
         ("const L: u32 = 1u;", format!("const L: u32 = {run}u;")),
         ("const RUNS: u32 = 16u;", format!("const RUNS: u32 = {runs}u;")),
         ("const ACTIVE: u32 = 256u;", format!("const ACTIVE: u32 = {}u;", TILE * runs)),
+        ("const WG: u32 = 256u;", format!("const WG: u32 = {}u;", (TILE * runs).max(32))),
     ] {
         assert!(src.contains(from), "ssim.wgsl: {from} not found");
         src = src.replacen(from, &to, 1);
