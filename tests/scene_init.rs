@@ -22,7 +22,7 @@ fn cloud(n: usize, seed: u64) -> Vec<[f32; 3]> {
         .map(|i| {
             // Clustered plus a few far outliers, like real SfM points.
             let s = if i % 50 == 0 { 100.0 } else { 1.0 };
-            [0, 1, 2].map(|_| (rng.uniform() as f32 - 0.5) * s)
+            [0, 1, 2].map(|_| (rng.uniform() - 0.5) * s)
         })
         .collect()
 }
@@ -162,7 +162,7 @@ fn random_points_fill_the_train_frusta() {
     let mut rng = init::Rng::new(9);
     let reference: Vec<[f32; 3]> = (0..400_000)
         .map(|_| {
-            let u = [0, 1, 2].map(|_| rng.uniform() as f32);
+            let u = [0, 1, 2].map(|_| rng.uniform());
             [-1.5 + 4.5 * u[0], -1.2 + 2.4 * u[1], 1.0 + 2.0 * u[2]]
         })
         .filter(inside)

@@ -77,25 +77,7 @@ pub fn default_cache_dir(scene_name: &str) -> PathBuf {
     home.join(".cache/gsd").join(scene_name)
 }
 
-/// Small deterministic generator (splitmix64): seeded runs must repeat.
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Rng {
-        Rng(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
+pub use crate::rng::Rng;
 
 /// A train frustum between near and far.
 struct Frustum {
@@ -123,10 +105,10 @@ impl Frustum {
     /// Uniform in the frustum: depth with density ∝ z², pixel uniform.
     fn sample(&self, rng: &mut Rng) -> [f64; 3] {
         let (n3, f3) = (self.near.powi(3), self.far.powi(3));
-        let z = (n3 + rng.uniform() * (f3 - n3)).cbrt();
+        let z = (n3 + rng.uniform_f64() * (f3 - n3)).cbrt();
         let c = &self.cam;
-        let u = rng.uniform() * c.width as f64;
-        let v = rng.uniform() * c.height as f64;
+        let u = rng.uniform_f64() * c.width as f64;
+        let v = rng.uniform_f64() * c.height as f64;
         let xc = [
             (u - c.cx as f64) / c.fx as f64 * z,
             (v - c.cy as f64) / c.fy as f64 * z,
@@ -182,7 +164,7 @@ pub fn random_in_frusta(
             tries < count.saturating_mul(1000).max(1000),
             "random init: rejection sampling does not converge"
         );
-        let mut pick = rng.uniform() * total;
+        let mut pick = rng.uniform_f64() * total;
         let f = frusta
             .iter()
             .find(|f| {
@@ -192,13 +174,13 @@ pub fn random_in_frusta(
             .unwrap_or(&frusta[frusta.len() - 1]);
         let p = f.sample(&mut rng);
         let inside = frusta.iter().filter(|g| g.contains(p)).count().max(1);
-        if rng.uniform() * inside as f64 >= 1.0 {
+        if rng.uniform_f64() * inside as f64 >= 1.0 {
             continue;
         }
         pts.positions.push(p.map(|v| v as f32));
         // 3DGS's random init: grey with a little noise.
         pts.colors
-            .push([0, 1, 2].map(|_| 0.5 + (rng.uniform() as f32 - 0.5) * 0.02));
+            .push([0, 1, 2].map(|_| 0.5 + (rng.uniform_f64() as f32 - 0.5) * 0.02));
     }
     Ok(pts)
 }

@@ -142,32 +142,7 @@ pub fn to_f64(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
 }
 
-/// SplitMix64: tiny, deterministic, good enough for test scenes.
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Rng {
-        Rng(seed)
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-
-    /// Uniform in [lo, hi).
-    pub fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.unit()
-    }
-}
+pub use gsd::rng::Rng;
 
 /// Row-major 3×3 rotation Rx(a)·Ry(b).
 fn rotation_xy(a: f32, b: f32) -> [[f32; 3]; 3] {
@@ -261,7 +236,7 @@ fn random_gaussian(rng: &mut Rng, kind: usize, cam: &Camera) -> RandomGaussian {
     match kind {
         1 => {
             // Behind the camera, or between the camera and the near plane.
-            view[2] = if rng.unit() < 0.5 { -z } else { 0.005 };
+            view[2] = if rng.uniform() < 0.5 { -z } else { 0.005 };
         }
         2 => {
             let tu = (rng.range(0.0, (cam.width / 16) as f32)).round() * 16.0;
