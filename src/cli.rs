@@ -7,6 +7,9 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 
+mod commands;
+pub use commands::train_config as commands_train_config;
+
 #[derive(Parser, Debug)]
 #[command(
     name = "gsd",
@@ -23,10 +26,89 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
-    /// Print the GPU adapter, its features and the limits that matter.
-    Info,
-    /// Render a PLY model (or the built-in demo scene) from a camera to PNG.
+    /// Print the GPU adapter, its features and the limits that matter; with --scene, describe
+    /// the scene, its split and initial points instead.
+    Info(InfoArgs),
+    /// Render a PLY model (or the built-in demo scene) from a camera to PNG; with --run, a
+    /// camera path of a trained run to PNG frames and an animation.
     Render(RenderArgs),
+    /// Train a run (3DGS on the few-shot split).
+    Train(TrainArgs),
+    /// Export a run's trained Gaussians to an INRIA 3DGS PLY.
+    Export(ExportArgs),
+    /// Evaluate runs on their test views (metrics.json); several runs print one table.
+    Eval(EvalArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct InfoArgs {
+    /// Scene name (under $GSD_DATA), folder, or `synthetic`.
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// Train views (a number or "all").
+    #[arg(long, default_value = "3")]
+    pub views: String,
+    /// Config preset or file (its resolution, background and init are used).
+    #[arg(long)]
+    pub config: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Scene name (under $GSD_DATA), folder, or `synthetic` (built in; `synthetic:SEED`).
+    #[arg(long, default_value = "synthetic")]
+    pub scene: String,
+    /// Train views (a number or "all").
+    #[arg(long, default_value = "3")]
+    pub views: String,
+    /// Config preset (configs/NAME.json) or file; default: the preset of the scene's dataset.
+    #[arg(long)]
+    pub config: Option<String>,
+    /// Schedule length (steps).
+    #[arg(long)]
+    pub iters: Option<u32>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override any config value: KEY=VALUE with a dotted key, e.g. lr.opacities=0.02.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Run folder (default runs/SCENE_Nv).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue from the run folder's latest checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// End at this step with a checkpoint (the schedule stays --iters long).
+    #[arg(long)]
+    pub stop_after: Option<u32>,
+    /// No progress lines.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// Run folder.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Output PLY.
+    #[arg(long)]
+    pub ply: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Run folder to evaluate.
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// Several run folders: evaluated where metrics.json is missing, then one table.
+    pub runs: Vec<PathBuf>,
+    /// Re-evaluate runs that already have metrics.json.
+    #[arg(long)]
+    pub force: bool,
+    /// LPIPS network weights (not supported yet: LPIPS is reported as n/a).
+    #[arg(long)]
+    pub lpips_weights: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -38,9 +120,18 @@ pub struct RenderArgs {
     /// OpenCV axes; default: a 60° camera at the origin looking down +z.
     #[arg(long)]
     pub camera: Option<PathBuf>,
-    /// Output PNG (RGB).
-    #[arg(long, default_value = "render.png")]
-    pub out: PathBuf,
+    /// Output PNG (RGB); with --run, the output folder (default RUN/path_NAME).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Trained run folder: render a camera path of it (see --path, --frames).
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// Camera path for --run: spiral (LLFF/NeRF) or trajectory (through the dataset's cameras).
+    #[arg(long, default_value = "spiral")]
+    pub path: String,
+    /// Frames of the camera path.
+    #[arg(long, default_value_t = 60)]
+    pub frames: usize,
     /// Also write normalised depth as 16-bit PNG (range printed).
     #[arg(long)]
     pub depth: Option<PathBuf>,
@@ -59,12 +150,21 @@ pub struct RenderArgs {
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Info => {
-            let gpu = Gpu::new(cli.adapter.as_deref())?;
-            println!("{}", gpu.info);
-            Ok(())
+        Command::Info(a) => match &a.scene {
+            None => {
+                let gpu = Gpu::new(cli.adapter.as_deref())?;
+                println!("{}", gpu.info);
+                Ok(())
+            }
+            Some(scene) => commands::info_scene(cli.adapter.as_deref(), scene, &a),
+        },
+        Command::Render(args) if args.run.is_some() => {
+            commands::render_path(cli.adapter.as_deref(), &args)
         }
         Command::Render(args) => render(cli.adapter.as_deref(), &args),
+        Command::Train(a) => commands::train(cli.adapter.as_deref(), &a),
+        Command::Export(a) => commands::export(&a),
+        Command::Eval(a) => commands::eval(cli.adapter.as_deref(), &a),
     }
 }
 
@@ -92,14 +192,15 @@ fn render(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
     let frame = rast.forward(&gpu, &gs, &cam, &settings)?;
     let pixels = (cam.width * cam.height) as usize;
     let img: Vec<f32> = gpu.read(&frame.img, 4 * pixels);
-    crate::render::image::save_rgb(&a.out, &img, cam.width, cam.height, 4)?;
+    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("render.png"));
+    crate::render::image::save_rgb(&out, &img, cam.width, cam.height, 4)?;
     eprintln!(
         "rendered {} Gaussians ({} tile intersections) at {}x{} to {}",
         splats.len(),
         frame.num_intersections,
         cam.width,
         cam.height,
-        a.out.display()
+        out.display()
     );
     if let Some(dp) = &a.depth {
         let depth: Vec<f32> = gpu.read(&frame.depth, pixels);

@@ -2,6 +2,7 @@
 
 pub mod camera;
 pub mod image;
+pub mod path;
 pub mod raster;
 pub mod reference;
 pub mod sort;

@@ -13,6 +13,7 @@ pub mod init;
 pub mod llff;
 pub mod npy;
 pub mod split;
+pub mod synthetic;
 
 pub use init::{init_splats, initial_points, InitPoints, PointCloud};
 pub use split::{make_split, Split, ViewCount};
@@ -161,6 +162,9 @@ impl Default for LoadOptions {
 
 /// Loads a scene by bare name (under the data root) or by path.
 pub fn load_scene(name_or_path: &str, opts: &LoadOptions) -> Result<Scene> {
+    if is_synthetic_name(name_or_path) || opts.format == Some(SceneFormat::Synthetic) {
+        return synthetic::load(synthetic_seed(name_or_path));
+    }
     let dir = resolve_scene_dir(name_or_path)?;
     let format = match opts.format {
         Some(f) => f,
@@ -171,7 +175,7 @@ pub fn load_scene(name_or_path: &str, opts: &LoadOptions) -> Result<Scene> {
         SceneFormat::Colmap => colmap_scene::load(&dir, opts.resolution.unwrap_or(4))?,
         SceneFormat::Dtu => dtu::load(&dir, opts.resolution.unwrap_or(4))?,
         SceneFormat::Blender => blender::load(&dir, opts.resolution.unwrap_or(2), opts.background)?,
-        SceneFormat::Synthetic => bail!("synthetic scenes are built in memory, not loaded"),
+        SceneFormat::Synthetic => synthetic::load(0)?,
     };
     if scene.name.is_empty() {
         scene.name = scene_name(&dir);
@@ -181,6 +185,18 @@ pub fn load_scene(name_or_path: &str, opts: &LoadOptions) -> Result<Scene> {
     }
     scene.validate()?;
     Ok(scene)
+}
+
+/// `synthetic` or `synthetic:SEED`, unless a folder of that name exists.
+pub fn is_synthetic_name(name: &str) -> bool {
+    (name == "synthetic" || name.starts_with("synthetic:")) && !Path::new(name).is_dir()
+}
+
+/// The seed of `synthetic:SEED` (0 for plain `synthetic` or an unreadable seed).
+pub fn synthetic_seed(name: &str) -> u64 {
+    name.strip_prefix("synthetic:")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0)
 }
 
 /// Last path component, used as the scene name (cache folder key).

@@ -1,0 +1,264 @@
+//! The `train`, `export`, `eval`, `info --scene` and `render --run` commands.
+
+use super::{EvalArgs, ExportArgs, InfoArgs, RenderArgs, TrainArgs};
+use crate::eval;
+use crate::gpu::Gpu;
+use crate::render::path;
+use crate::render::raster::{GpuSplats, Rasterizer};
+use crate::render::{Camera, RenderSettings};
+use crate::scene::{self, SceneFormat};
+use crate::train::checkpoint::RunInfo;
+use crate::train::config::TrainConfig;
+use crate::train::trainer::{self, TrainOptions};
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// The preset of the dataset a scene belongs to (detected from its files).
+fn dataset_preset(scene: &str) -> Result<&'static str> {
+    if scene::is_synthetic_name(scene) {
+        return Ok("synthetic");
+    }
+    let dir = scene::resolve_scene_dir(scene)?;
+    Ok(match scene::detect_format(&dir)? {
+        SceneFormat::Llff => "llff",
+        SceneFormat::Colmap => "mip360",
+        SceneFormat::Dtu => "dtu",
+        SceneFormat::Blender => "blender",
+        SceneFormat::Synthetic => "synthetic",
+    })
+}
+
+/// The config of `gsd train`: preset or file, then the single-value flags.
+pub fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
+    let name = match &a.config {
+        Some(c) => c.clone(),
+        None => dataset_preset(&a.scene)?.to_string(),
+    };
+    let mut cfg = TrainConfig::preset(&name)?;
+    for s in &a.set {
+        cfg.set(s)?;
+    }
+    if let Some(k) = a.iters {
+        cfg.iters = k;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    cfg.validate().with_context(|| format!("config {name}"))?;
+    Ok(cfg)
+}
+
+fn default_run_dir(scene: &str, views: &str) -> PathBuf {
+    let name = Path::new(scene)
+        .file_name()
+        .map(|n| n.to_string_lossy().replace(':', "_"))
+        .unwrap_or_else(|| "scene".into());
+    PathBuf::from("runs").join(format!("{name}_{views}v"))
+}
+
+pub fn train(adapter: Option<&str>, a: &TrainArgs) -> Result<()> {
+    let _: scene::ViewCount = a.views.parse()?;
+    let config = train_config(a)?;
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| default_run_dir(&a.scene, &a.views));
+    let gpu = Gpu::new(adapter)?;
+    if !a.quiet {
+        eprintln!("adapter: {} ({})", gpu.info.name, gpu.info.backend);
+    }
+    let opts = TrainOptions {
+        run: RunInfo {
+            scene: a.scene.clone(),
+            views: a.views.clone(),
+        },
+        config,
+        out: out.clone(),
+        resume: a.resume,
+        iters: a.iters,
+        stop_after: a.stop_after,
+        quiet: a.quiet,
+    };
+    let r = trainer::train(&gpu, &opts)?;
+    let last = r.records.last();
+    println!(
+        "run {}: step {} gaussians {} loss {} train PSNR {} ({:.1} steps/s), checkpoint {}",
+        out.display(),
+        r.step,
+        r.gaussians,
+        last.map_or("n/a".into(), |l| format!("{:.4}", l.loss)),
+        last.map_or("n/a".into(), |l| format!("{:.2}", l.psnr)),
+        r.steps_per_s,
+        r.checkpoint.display()
+    );
+    Ok(())
+}
+
+pub fn export(a: &ExportArgs) -> Result<()> {
+    let (ckpt, path) = trainer::read_run_splats(&a.run)?;
+    crate::splat::ply::write_ply(&a.ply, &ckpt.splats)?;
+    println!(
+        "exported {} Gaussians (step {}, {}) to {}",
+        ckpt.splats.len(),
+        ckpt.step,
+        path.display(),
+        a.ply.display()
+    );
+    Ok(())
+}
+
+pub fn eval(adapter: Option<&str>, a: &EvalArgs) -> Result<()> {
+    let mut dirs: Vec<PathBuf> = a.run.iter().cloned().collect();
+    dirs.extend(a.runs.iter().cloned());
+    if dirs.is_empty() {
+        bail!("gsd eval: give --run DIR or one or more run folders");
+    }
+    if a.lpips_weights.is_some() {
+        eprintln!("note: LPIPS is not implemented yet; --lpips-weights is ignored");
+    }
+    let mut gpu = None;
+    let mut all = Vec::new();
+    for d in &dirs {
+        let reuse = dirs.len() > 1 && !a.force && d.join("metrics.json").exists();
+        let m = if reuse {
+            eval::read_metrics(d)?
+        } else {
+            if gpu.is_none() {
+                gpu = Some(Gpu::new(adapter)?);
+            }
+            let m = eval::evaluate_run(gpu.as_ref().expect("set above"), d)?;
+            println!("{}:", d.display());
+            println!("{}", eval::metrics::summary(&m));
+            m
+        };
+        all.push(m);
+    }
+    if dirs.len() > 1 {
+        println!("{}", eval::markdown_table(&all));
+        println!("{}", eval::LPIPS_NOTE);
+    }
+    Ok(())
+}
+
+pub fn info_scene(_adapter: Option<&str>, scene_name: &str, a: &InfoArgs) -> Result<()> {
+    let views: scene::ViewCount = a.views.parse()?;
+    let preset = match &a.config {
+        Some(c) => c.clone(),
+        None => dataset_preset(scene_name)?.to_string(),
+    };
+    let cfg = TrainConfig::preset(&preset)?;
+    let opts = scene::LoadOptions {
+        resolution: cfg.resolution,
+        background: cfg.background,
+        format: None,
+    };
+    let scene = scene::load_scene(scene_name, &opts)?;
+    let split = scene::make_split(&scene, views)?;
+    let points = trainer::initial_points(&scene, &split, &cfg)?;
+    print!("{}", scene::describe(&scene, &split, &points));
+    Ok(())
+}
+
+/// `gsd render --run DIR --path spiral|trajectory`: PNG frames and an animation.
+pub fn render_path(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
+    let dir = a.run.as_ref().expect("caller checks --run");
+    let (run, cfg) = trainer::read_run(dir)?;
+    let (ckpt, _) = trainer::read_run_splats(dir)?;
+    let gpu = Gpu::new(adapter)?;
+    let scene = trainer::load_scene(&gpu, &run, &cfg)?;
+    let split = trainer::split(&scene, &run)?;
+    let cams: Vec<Camera> = scene.views.iter().map(|v| v.camera).collect();
+    let frames = match a.path.as_str() {
+        "spiral" => {
+            let bounds = scene::depth_bounds(&scene, &(0..scene.views.len()).collect::<Vec<_>>());
+            let extent = scene::camera_extent(&scene, &[]);
+            path::spiral(&cams, a.frames, bounds, (4.0 * extent).max(1.0))
+        }
+        "trajectory" => path::trajectory(&cams, a.frames),
+        other => bail!("--path {other:?}: expected spiral or trajectory"),
+    };
+    anyhow::ensure!(!frames.is_empty(), "no frames to render (--frames 0?)");
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| dir.join(format!("path_{}", a.path)));
+    let every = cfg.sh_increase_every.max(1);
+    let settings = RenderSettings {
+        sh_degree: a
+            .sh_degree
+            .unwrap_or((ckpt.step / every).min(cfg.sh_degree))
+            .min(ckpt.splats.sh_degree),
+        background: cfg.background,
+        ..Default::default()
+    };
+    let rast = Rasterizer::new(&gpu);
+    let gs = GpuSplats::upload(&gpu, &ckpt.splats)?;
+    let mut images = Vec::new();
+    for (i, cam) in frames.iter().enumerate() {
+        let frame = rast.forward(&gpu, &gs, cam, &settings)?;
+        let px = (cam.width * cam.height) as usize;
+        let img: Vec<f32> = gpu.read(&frame.img, 4 * px);
+        let p = out.join(format!("frame_{i:04}.png"));
+        crate::render::image::save_rgb(&p, &img, cam.width, cam.height, 4)?;
+        images.push(img);
+    }
+    let (w, h) = (frames[0].width, frames[0].height);
+    let anim = write_animation(&out, &images, w, h)?;
+    eprintln!(
+        "rendered {} frames of the {} path ({} train views) to {}; {}",
+        frames.len(),
+        a.path,
+        split.train.len(),
+        out.display(),
+        anim
+    );
+    Ok(())
+}
+
+/// MP4 through ffmpeg when it is on PATH, else an animated GIF. Returns what was written.
+fn write_animation(dir: &Path, images: &[Vec<f32>], w: u32, h: u32) -> Result<String> {
+    let mp4 = dir.join("path.mp4");
+    let ffmpeg = std::process::Command::new("ffmpeg")
+        .args(["-y", "-loglevel", "error", "-framerate", "30", "-i"])
+        .arg(dir.join("frame_%04d.png"))
+        .args([
+            "-pix_fmt",
+            "yuv420p",
+            "-vf",
+            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        ])
+        .arg(&mp4)
+        .status();
+    if matches!(ffmpeg, Ok(s) if s.success()) {
+        return Ok(format!("video {}", mp4.display()));
+    }
+    let gif = dir.join("path.gif");
+    write_gif(&gif, images, w, h)?;
+    Ok(format!(
+        "animation {} (ffmpeg not found for MP4)",
+        gif.display()
+    ))
+}
+
+fn write_gif(path: &Path, images: &[Vec<f32>], w: u32, h: u32) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
+    enc.set_repeat(Repeat::Infinite)
+        .with_context(|| format!("writing {}", path.display()))?;
+    for img in images {
+        let rgba: Vec<u8> = img
+            .chunks_exact(4)
+            .flat_map(|p| {
+                let c = |v: f32| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+                [c(p[0]), c(p[1]), c(p[2]), 255]
+            })
+            .collect();
+        let buf = image::RgbaImage::from_raw(w, h, rgba).context("frame size")?;
+        let frame = image::Frame::from_parts(buf, 0, 0, image::Delay::from_numer_denom_ms(33, 1));
+        enc.encode_frame(frame)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

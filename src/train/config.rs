@@ -1,0 +1,295 @@
+//! Training hyper-parameters: one serde struct with the 3DGS defaults, presets per dataset in
+//! `configs/NAME.json`, single-value overrides from the command line.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::path::Path;
+
+/// The presets in `configs/`, by dataset.
+pub const PRESETS: [(&str, &str); 5] = [
+    ("llff", include_str!("../../configs/llff.json")),
+    ("mip360", include_str!("../../configs/mip360.json")),
+    ("dtu", include_str!("../../configs/dtu.json")),
+    ("blender", include_str!("../../configs/blender.json")),
+    ("synthetic", include_str!("../../configs/synthetic.json")),
+];
+
+/// Every hyper-parameter of a run. Missing keys take the 3DGS defaults; unknown keys are errors
+/// (a typo must not silently train with a default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Label of the method in result tables.
+    pub method: String,
+    /// Dataset family (llff, mip360, dtu, blender, synthetic): groups rows of result tables.
+    pub dataset: String,
+    /// Schedule length in steps.
+    pub iters: u32,
+    pub seed: u64,
+    /// Image downsampling factor; null = the format's few-shot default.
+    pub resolution: Option<u32>,
+    /// Render background (and the colour RGBA images are composited on).
+    pub background: [f32; 3],
+    /// A uniformly random render background each step (3DGS `--random_background`).
+    pub random_background: bool,
+    /// Largest SH degree; the active degree grows by one every `sh_increase_every` steps.
+    pub sh_degree: u32,
+    pub sh_increase_every: u32,
+    /// Weight λ of (1 − SSIM) in (1 − λ)·L1 + λ·(1 − SSIM).
+    pub ssim_lambda: f32,
+    pub lr: LrConfig,
+    pub densify: DensifyConfig,
+    /// Initial points: "auto" (the scene's own points for the synthetic scene, else the
+    /// train-view SfM points when cached, else random), "sfm-train", "sfm-all", "random".
+    pub init: String,
+    /// Number of points for random initialisation.
+    pub random_points: usize,
+    /// Steps between JSONL log lines (loss, PSNR, Gaussian count).
+    pub log_every: u32,
+    /// Steps between progress lines on stderr.
+    pub progress_every: u32,
+    /// Steps between checkpoints (0 = only at the end); the end always gets one.
+    pub checkpoint_every: u32,
+}
+
+/// Adam learning rates (3DGS `OptimizationParams`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LrConfig {
+    /// Positions: exponential decay from `means_init` to `means_final` over the run, both
+    /// multiplied by the scene extent.
+    pub means_init: f32,
+    pub means_final: f32,
+    pub sh_dc: f32,
+    pub sh_rest: f32,
+    pub opacities: f32,
+    pub log_scales: f32,
+    pub quats: f32,
+    pub adam_beta1: f32,
+    pub adam_beta2: f32,
+    pub adam_eps: f32,
+}
+
+/// Adaptive density control (3DGS `densify_and_prune`) and opacity reset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DensifyConfig {
+    pub enabled: bool,
+    /// Densify at steps from..until (exclusive), every `interval` steps.
+    pub from: u32,
+    /// null = half the schedule (few-shot runs stop growing early).
+    pub until: Option<u32>,
+    pub interval: u32,
+    /// Mean view-space positional gradient above which a Gaussian is cloned or split.
+    pub grad_threshold: f32,
+    /// Gaussians larger than this fraction of the scene extent are split, smaller cloned.
+    pub percent_dense: f32,
+    /// Prune below this opacity.
+    pub min_opacity: f32,
+    /// Prune Gaussians with a larger screen radius (px), once the first opacity reset is past.
+    pub max_screen_size: Option<f32>,
+    pub split_samples: u32,
+    pub split_scale_divisor: f32,
+    /// Steps between opacity resets (0 = never).
+    pub opacity_reset_interval: u32,
+    pub opacity_reset_value: f32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            method: "3DGS".into(),
+            dataset: "llff".into(),
+            iters: 10_000,
+            seed: 0,
+            resolution: None,
+            background: [0.0; 3],
+            random_background: false,
+            sh_degree: 3,
+            sh_increase_every: 1000,
+            ssim_lambda: 0.2,
+            lr: LrConfig::default(),
+            densify: DensifyConfig::default(),
+            init: "auto".into(),
+            random_points: 10_000,
+            log_every: 10,
+            progress_every: 100,
+            checkpoint_every: 0,
+        }
+    }
+}
+
+impl Default for LrConfig {
+    fn default() -> Self {
+        LrConfig {
+            means_init: 1.6e-4,
+            means_final: 1.6e-6,
+            sh_dc: 2.5e-3,
+            sh_rest: 2.5e-3 / 20.0,
+            opacities: 0.05,
+            log_scales: 5e-3,
+            quats: 1e-3,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-15,
+        }
+    }
+}
+
+impl Default for DensifyConfig {
+    fn default() -> Self {
+        DensifyConfig {
+            enabled: true,
+            from: 500,
+            until: None,
+            interval: 100,
+            grad_threshold: 0.0005,
+            percent_dense: 0.01,
+            min_opacity: 0.005,
+            max_screen_size: Some(20.0),
+            split_samples: 2,
+            split_scale_divisor: 1.6,
+            opacity_reset_interval: 3000,
+            opacity_reset_value: 0.01,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a config file. Errors name the file and, for a bad value, the field.
+    pub fn from_file(path: &Path) -> Result<TrainConfig> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        Self::from_json(&text).with_context(|| format!("config {}", path.display()))
+    }
+
+    pub fn from_json(text: &str) -> Result<TrainConfig> {
+        let value: Value = serde_json::from_str(text).context("not valid JSON")?;
+        from_value(value)
+    }
+
+    /// A config file path, or the name of a built-in preset (`configs/NAME.json`, compiled in
+    /// so the binary works from any folder).
+    pub fn preset(name_or_path: &str) -> Result<TrainConfig> {
+        let p = Path::new(name_or_path);
+        if p.is_file() {
+            return Self::from_file(p);
+        }
+        match PRESETS.iter().find(|(n, _)| *n == name_or_path) {
+            Some((n, text)) => {
+                Self::from_json(text).with_context(|| format!("built-in config configs/{n}.json"))
+            }
+            None => bail!(
+                "config {name_or_path:?}: no such file, and not a preset ({})",
+                PRESETS.iter().map(|p| p.0).collect::<Vec<_>>().join(", ")
+            ),
+        }
+    }
+
+    /// Applies `key=value` (dotted key, JSON value; bare words are strings), e.g.
+    /// `lr.opacities=0.02`, `densify.until=null`, `method=FSGS-like`.
+    pub fn set(&mut self, assignment: &str) -> Result<()> {
+        let (key, raw) = assignment
+            .split_once('=')
+            .with_context(|| format!("--set {assignment:?}: expected KEY=VALUE"))?;
+        let new: Value =
+            serde_json::from_str(raw).unwrap_or_else(|_| Value::String(raw.to_string()));
+        let mut value = serde_json::to_value(&*self).expect("config serialises");
+        let mut slot = &mut value;
+        for part in key.split('.') {
+            slot = slot
+                .as_object_mut()
+                .and_then(|o| o.get_mut(part))
+                .with_context(|| format!("--set {assignment:?}: no config field {key:?}"))?;
+        }
+        *slot = new;
+        *self = from_value(value).with_context(|| format!("--set {assignment:?}"))?;
+        Ok(())
+    }
+
+    /// The step densification stops at.
+    pub fn densify_until(&self) -> u32 {
+        self.densify.until.unwrap_or(self.iters / 2)
+    }
+
+    /// Checks values that would make training meaningless or crash.
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(self.iters > 0, "iters must be positive");
+        anyhow::ensure!(self.sh_degree <= 3, "sh_degree {} > 3", self.sh_degree);
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.ssim_lambda),
+            "ssim_lambda {} is not in [0, 1]",
+            self.ssim_lambda
+        );
+        anyhow::ensure!(
+            self.densify.interval > 0,
+            "densify.interval must be positive"
+        );
+        anyhow::ensure!(
+            ["auto", "sfm-train", "sfm-all", "random"].contains(&self.init.as_str()),
+            "init {:?}: expected auto, sfm-train, sfm-all or random",
+            self.init
+        );
+        Ok(())
+    }
+}
+
+/// Deserialises a config value; on failure finds the field that breaks it.
+fn from_value(value: Value) -> Result<TrainConfig> {
+    match serde_json::from_value::<TrainConfig>(value.clone()) {
+        Ok(c) => Ok(c),
+        Err(e) => {
+            let base = serde_json::to_value(TrainConfig::default()).expect("config serialises");
+            match bad_field(&value, &base, "") {
+                Some(field) => bail!("field {field:?}: {e}"),
+                None => bail!("{e}"),
+            }
+        }
+    }
+}
+
+/// The dotted path of the first user field that fails on its own when put into `base`
+/// (serde_json's errors name the field only for unknown keys).
+fn bad_field(user: &Value, base: &Value, prefix: &str) -> Option<String> {
+    let Value::Object(fields) = user else {
+        return None;
+    };
+    for (k, v) in fields {
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        let mut trial = base.clone();
+        set_path(&mut trial, &path, v.clone());
+        if serde_json::from_value::<TrainConfig>(trial).is_err() {
+            let inner = base_at(base, &path);
+            if let (Value::Object(_), Some(Value::Object(_))) = (v, inner) {
+                if let Some(deeper) = bad_field(v, base, &path) {
+                    return Some(deeper);
+                }
+            }
+            return Some(path);
+        }
+    }
+    None
+}
+
+fn base_at<'a>(base: &'a Value, path: &str) -> Option<&'a Value> {
+    path.split('.').try_fold(base, |v, p| v.get(p))
+}
+
+fn set_path(root: &mut Value, path: &str, new: Value) {
+    let parts: Vec<&str> = path.split('.').collect();
+    let mut slot = root;
+    for p in &parts[..parts.len() - 1] {
+        match slot.get_mut(*p) {
+            Some(s) => slot = s,
+            None => return,
+        }
+    }
+    if let Value::Object(o) = slot {
+        o.insert(parts[parts.len() - 1].to_string(), new);
+    }
+}

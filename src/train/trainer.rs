@@ -1,0 +1,553 @@
+//! The optimisation loop: one train view per step (shuffled without replacement per epoch),
+//! render → L1+SSIM loss → backward → Adam, with 3DGS's SH schedule, densification and opacity
+//! resets, logs and checkpoints. Everything that influences later steps is in the checkpoint,
+//! so a resumed run is bit-identical to a straight one.
+
+use super::adam::{exp_lr, Adam, LearningRates};
+use super::checkpoint::{self, Checkpoint, RunInfo};
+use super::config::TrainConfig;
+use super::log::{self, JsonlLog, LogRecord};
+use crate::gpu::Gpu;
+use crate::loss::{read_loss, LossOutput, PhotometricLoss};
+use crate::render::raster::{new_stats, GpuGrads, GpuSplats, Rasterizer};
+use crate::render::RenderSettings;
+use crate::rng::Rng;
+use crate::scene::{self, InitPoints, LoadOptions, Scene, Split, ViewCount};
+use crate::splat::densify::{self, DensifyConfig};
+use anyhow::{bail, Context, Result};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use wgpu::Buffer;
+
+/// Loads the scene of a run with the config's resolution and background.
+pub fn load_scene(gpu: &Gpu, run: &RunInfo, cfg: &TrainConfig) -> Result<Scene> {
+    if scene::is_synthetic_name(&run.scene) {
+        return scene::synthetic::build(gpu, scene::synthetic_seed(&run.scene));
+    }
+    let opts = LoadOptions {
+        resolution: cfg.resolution,
+        background: cfg.background,
+        format: None,
+    };
+    scene::load_scene(&run.scene, &opts)
+}
+
+/// The split of a run (`--views`).
+pub fn split(scene: &Scene, run: &RunInfo) -> Result<Split> {
+    let views: ViewCount = run.views.parse()?;
+    scene::make_split(scene, views)
+}
+
+/// Initial points as `cfg.init` says; "auto" falls back to random points with a note when the
+/// train-view SfM points are not cached.
+pub fn initial_points(
+    scene: &Scene,
+    split: &Split,
+    cfg: &TrainConfig,
+) -> Result<scene::PointCloud> {
+    let random = InitPoints::Random {
+        count: cfg.random_points,
+        seed: cfg.seed,
+    };
+    let sfm_train = InitPoints::SfmTrain { cache_dir: None };
+    match cfg.init.as_str() {
+        "auto" if scene.format == scene::SceneFormat::Synthetic => scene
+            .points
+            .clone()
+            .context("the synthetic scene has no points"),
+        "auto" => match scene::initial_points(scene, split, &sfm_train) {
+            Ok(p) => Ok(p),
+            Err(e) => {
+                eprintln!(
+                    "note: init auto: {} (falling back to {} random points)",
+                    e.to_string().lines().next().unwrap_or(""),
+                    cfg.random_points
+                );
+                scene::initial_points(scene, split, &random)
+            }
+        },
+        "sfm-train" => scene::initial_points(scene, split, &sfm_train),
+        "sfm-all" => scene::initial_points(scene, split, &InitPoints::SfmAll),
+        "random" => scene::initial_points(scene, split, &random),
+        other => bail!("unknown init {other:?}"),
+    }
+}
+
+/// Per-image-size buffers: loss outputs and a zero depth gradient.
+struct SizeBuffers {
+    loss: LossOutput,
+    zero_depth: Buffer,
+}
+
+/// The training state and the objects that act on it.
+pub struct Trainer<'g> {
+    gpu: &'g Gpu,
+    rast: Rasterizer,
+    loss: PhotometricLoss,
+    pub cfg: TrainConfig,
+    pub scene: Scene,
+    pub split: Split,
+    /// 3DGS's camera extent of the train views (scales position lr and densification).
+    pub extent: f32,
+    targets: HashMap<usize, Buffer>,
+    sizes: HashMap<(u32, u32), SizeBuffers>,
+    pub splats: GpuSplats,
+    adam: Adam,
+    grads: GpuGrads,
+    stats: Buffer,
+    /// Steps done.
+    pub step: u32,
+    rng: Rng,
+    queue: Vec<usize>,
+}
+
+impl<'g> Trainer<'g> {
+    /// A fresh run: initial Gaussians from the config's initial points.
+    pub fn new(gpu: &'g Gpu, scene: Scene, split: Split, cfg: TrainConfig) -> Result<Self> {
+        cfg.validate()?;
+        let pts = initial_points(&scene, &split, &cfg)?;
+        anyhow::ensure!(
+            !pts.positions.is_empty(),
+            "no initial points for scene {}",
+            scene.name
+        );
+        let init = scene::init_splats(&pts.positions, &pts.colors, cfg.sh_degree);
+        let splats = GpuSplats::upload(gpu, &init)?;
+        let adam = Adam::new(gpu, &splats);
+        let stats = new_stats(gpu, splats.n);
+        let rng = Rng::new(cfg.seed);
+        Self::assemble(
+            gpu,
+            scene,
+            split,
+            cfg,
+            splats,
+            adam,
+            stats,
+            0,
+            rng,
+            Vec::new(),
+        )
+    }
+
+    /// Continues from a checkpoint (its config, not the caller's, drives the state).
+    pub fn from_checkpoint(
+        gpu: &'g Gpu,
+        scene: Scene,
+        split: Split,
+        c: &Checkpoint,
+    ) -> Result<Self> {
+        c.config.validate()?;
+        if let Some(&bad) = c.view_queue.iter().find(|v| !split.train.contains(v)) {
+            bail!("checkpoint's view queue holds view {bad}, not a train view of this split");
+        }
+        let splats = GpuSplats::upload(gpu, &c.splats)?;
+        let adam = Adam::upload(gpu, &c.adam, splats.n);
+        let stats = gpu.buffer_from("densify_stats", &c.stats);
+        let rng = Rng { state: c.rng_state };
+        Self::assemble(
+            gpu,
+            scene,
+            split,
+            c.config.clone(),
+            splats,
+            adam,
+            stats,
+            c.step,
+            rng,
+            c.view_queue.clone(),
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        gpu: &'g Gpu,
+        scene: Scene,
+        split: Split,
+        cfg: TrainConfig,
+        splats: GpuSplats,
+        adam: Adam,
+        stats: Buffer,
+        step: u32,
+        rng: Rng,
+        queue: Vec<usize>,
+    ) -> Result<Self> {
+        anyhow::ensure!(!split.train.is_empty(), "the split has no train views");
+        let extent = scene::camera_extent(&scene, &split.train).max(1e-6);
+        let targets = split
+            .train
+            .iter()
+            .map(|&i| (i, gpu.buffer_from("target", &scene.views[i].image)))
+            .collect();
+        let grads = GpuGrads::new(gpu, &splats);
+        Ok(Trainer {
+            gpu,
+            rast: Rasterizer::new(gpu),
+            loss: PhotometricLoss::new(gpu),
+            cfg,
+            scene,
+            split,
+            extent,
+            targets,
+            sizes: HashMap::new(),
+            splats,
+            adam,
+            grads,
+            stats,
+            step,
+            rng,
+            queue,
+        })
+    }
+
+    pub fn gaussians(&self) -> u32 {
+        self.splats.n
+    }
+
+    /// The next train view: pops the epoch's queue, refilled by a seeded shuffle.
+    fn next_view(&mut self) -> usize {
+        if self.queue.is_empty() {
+            self.queue = self.split.train.clone();
+            self.rng.shuffle(&mut self.queue);
+        }
+        self.queue.pop().expect("queue refilled above")
+    }
+
+    /// 3DGS: the active SH degree goes up by one every `sh_increase_every` steps.
+    fn sh_degree(&self, it: u32) -> u32 {
+        let every = self.cfg.sh_increase_every.max(1);
+        (it / every).min(self.cfg.sh_degree)
+    }
+
+    fn learning_rates(&self, it: u32) -> LearningRates {
+        let l = &self.cfg.lr;
+        LearningRates {
+            means: exp_lr(
+                it,
+                self.cfg.iters,
+                l.means_init * self.extent,
+                l.means_final * self.extent,
+            ),
+            sh_dc: l.sh_dc,
+            sh_rest: l.sh_rest,
+            opacities: l.opacities,
+            log_scales: l.log_scales,
+            quats: l.quats,
+        }
+    }
+
+    /// One optimisation step. With `measure`, reads back the loss and the render to return a
+    /// log record (a GPU sync; not every step).
+    pub fn step(&mut self, measure: bool) -> Result<Option<LogRecord>> {
+        let it = self.step + 1;
+        let view = self.next_view();
+        let background = if self.cfg.random_background {
+            [self.rng.uniform(), self.rng.uniform(), self.rng.uniform()]
+        } else {
+            self.cfg.background
+        };
+        let sh_degree = self.sh_degree(it);
+        let lr = self.learning_rates(it);
+        let settings = RenderSettings {
+            sh_degree,
+            background,
+            ..Default::default()
+        };
+        let cam = self.scene.views[view].camera;
+        let gpu = self.gpu;
+        let frame = self.rast.forward(gpu, &self.splats, &cam, &settings)?;
+        let size = self
+            .sizes
+            .entry((cam.width, cam.height))
+            .or_insert_with(|| SizeBuffers {
+                loss: LossOutput::new(gpu, cam.width, cam.height),
+                zero_depth: gpu.buffer("zero_v_depth", 4 * cam.width as u64 * cam.height as u64),
+            });
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        self.loss.forward_backward_into(
+            gpu,
+            &mut enc,
+            &frame.img,
+            &self.targets[&view],
+            self.cfg.ssim_lambda,
+            &size.loss,
+        )?;
+        gpu.queue.submit(Some(enc.finish()));
+        self.rast.backward(
+            gpu,
+            &self.splats,
+            &frame,
+            &size.loss.grad,
+            &size.zero_depth,
+            &self.grads,
+            &self.stats,
+        );
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        self.adam
+            .step(gpu, &mut enc, &self.splats, &self.grads, &lr);
+        gpu.queue.submit(Some(enc.finish()));
+
+        let record = if measure {
+            let v = read_loss(gpu, &size.loss);
+            let px = (cam.width * cam.height) as usize;
+            let img: Vec<f32> = gpu.read(&frame.img, 4 * px);
+            let rgb: Vec<f32> = img
+                .chunks_exact(4)
+                .flat_map(|p| [p[0], p[1], p[2]])
+                .collect();
+            let psnr = crate::loss::psnr(&rgb, &self.scene.views[view].image) as f32;
+            Some(LogRecord {
+                step: it,
+                loss: v.loss,
+                l1: v.l1,
+                ssim: v.ssim,
+                psnr,
+                gaussians: self.splats.n,
+                sh_degree,
+                lr_means: lr.means,
+                elapsed_s: 0.0,
+            })
+        } else {
+            None
+        };
+        self.density_control(it)?;
+        self.step = it;
+        Ok(record)
+    }
+
+    /// 3DGS's densify-and-prune and opacity reset schedule (after the optimiser step).
+    fn density_control(&mut self, it: u32) -> Result<()> {
+        let d = &self.cfg.densify;
+        if !d.enabled || it >= self.cfg.densify_until() {
+            return Ok(());
+        }
+        if it > d.from && it % d.interval == 0 {
+            let past_reset = d.opacity_reset_interval > 0 && it > d.opacity_reset_interval;
+            let cfg = DensifyConfig {
+                grad_threshold: d.grad_threshold,
+                percent_dense: d.percent_dense,
+                min_opacity: d.min_opacity,
+                max_screen_size: if past_reset { d.max_screen_size } else { None },
+                split_samples: d.split_samples,
+                split_scale_divisor: d.split_scale_divisor,
+            };
+            // A seed per step keeps split sampling reproducible without extra state.
+            let seed = self.cfg.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            densify::densify_and_prune(
+                self.gpu,
+                &mut self.splats,
+                &mut self.adam,
+                &mut self.stats,
+                &cfg,
+                self.extent,
+                seed,
+            )
+            .with_context(|| format!("densification at step {it}"))?;
+            self.grads = GpuGrads::new(self.gpu, &self.splats);
+        }
+        let white = self.cfg.background == [1.0; 3] && !self.cfg.random_background;
+        let reset_now = (d.opacity_reset_interval > 0 && it % d.opacity_reset_interval == 0)
+            || (white && it == d.from);
+        if reset_now {
+            let mut enc = self.gpu.device.create_command_encoder(&Default::default());
+            densify::reset_opacity(
+                self.gpu,
+                &mut enc,
+                &self.splats,
+                &mut self.adam,
+                d.opacity_reset_value,
+            );
+            self.gpu.queue.submit(Some(enc.finish()));
+        }
+        Ok(())
+    }
+
+    /// The whole state as a checkpoint.
+    pub fn checkpoint(&self, run: &RunInfo) -> Checkpoint {
+        Checkpoint {
+            step: self.step,
+            splats: self.splats.download(self.gpu),
+            adam: self.adam.download(self.gpu),
+            stats: self.gpu.read(&self.stats, 3 * self.splats.n as usize),
+            rng_state: self.rng.state,
+            view_queue: self.queue.clone(),
+            run: run.clone(),
+            config: self.cfg.clone(),
+        }
+    }
+}
+
+/// What `gsd train` is asked to do.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub run: RunInfo,
+    pub config: TrainConfig,
+    pub out: PathBuf,
+    /// Continue from the latest checkpoint in `out` (its config; `iters` may lengthen it).
+    pub resume: bool,
+    /// `--iters` as given: on resume the only config value taken from the command line.
+    pub iters: Option<u32>,
+    /// End at this step (writing a checkpoint) although the schedule is longer.
+    pub stop_after: Option<u32>,
+    /// No progress lines.
+    pub quiet: bool,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    pub step: u32,
+    pub gaussians: u32,
+    pub records: Vec<LogRecord>,
+    pub checkpoint: PathBuf,
+    pub steps_per_s: f64,
+}
+
+/// Trains (or resumes) a run into `opts.out`: config.json, run.json, log.jsonl, checkpoints,
+/// plot.svg.
+pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
+    let out = &opts.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let resume_from = if opts.resume {
+        let p = checkpoint::latest(out)?
+            .with_context(|| format!("--resume: no ckpt_*.safetensors in {}", out.display()))?;
+        Some(checkpoint::load(&p)?)
+    } else {
+        None
+    };
+    let (run, mut trainer) = match resume_from {
+        Some(mut c) => {
+            // The schedule length may be given again on the command line; all else is the run's.
+            if let Some(k) = opts.iters {
+                c.config.iters = k;
+            }
+            let scene = load_scene(gpu, &c.run, &c.config)?;
+            let split = split(&scene, &c.run)?;
+            let t = Trainer::from_checkpoint(gpu, scene, split, &c)?;
+            (c.run.clone(), t)
+        }
+        None => {
+            let scene = load_scene(gpu, &opts.run, &opts.config)?;
+            let split = split(&scene, &opts.run)?;
+            (
+                opts.run.clone(),
+                Trainer::new(gpu, scene, split, opts.config.clone())?,
+            )
+        }
+    };
+    write_json(&out.join("config.json"), &effective_config(&trainer.cfg))?;
+    write_json(&out.join("run.json"), &run)?;
+    let log_path = out.join("log.jsonl");
+    let mut jsonl = JsonlLog::open(&log_path, Some(trainer.step))?;
+    let end = opts
+        .stop_after
+        .unwrap_or(trainer.cfg.iters)
+        .min(trainer.cfg.iters);
+    if !opts.quiet {
+        eprintln!(
+            "training {} ({}, {} train views) from step {} to {} of {}: {} Gaussians, extent {:.3}",
+            trainer.scene.name,
+            trainer.split.label,
+            trainer.split.train.len(),
+            trainer.step,
+            end,
+            trainer.cfg.iters,
+            trainer.gaussians(),
+            trainer.extent
+        );
+    }
+    let start = Instant::now();
+    let first = trainer.step;
+    let mut records = Vec::new();
+    let mut last_ckpt = None;
+    while trainer.step < end {
+        let it = trainer.step + 1;
+        let cfg = &trainer.cfg;
+        let log_now = every(it, cfg.log_every) || it == end;
+        let progress_now = !opts.quiet && (every(it, cfg.progress_every) || it == end);
+        if let Some(mut r) = trainer.step(log_now || progress_now)? {
+            r.elapsed_s = start.elapsed().as_secs_f64();
+            if log_now {
+                jsonl.write(&r)?;
+                records.push(r.clone());
+            }
+            if progress_now {
+                let sps = (it - first) as f64 / r.elapsed_s.max(1e-9);
+                eprintln!("{}", log::progress_line(&r, trainer.cfg.iters, sps));
+            }
+        }
+        let ck = trainer.cfg.checkpoint_every;
+        if (ck > 0 && it % ck == 0) || it == end {
+            let path = checkpoint::checkpoint_path(out, it);
+            checkpoint::save(&path, &trainer.checkpoint(&run))?;
+            last_ckpt = Some(path);
+        }
+    }
+    let checkpoint = match last_ckpt {
+        Some(p) => p,
+        None => {
+            // Nothing left to do (already at the end): still leave a checkpoint of this state.
+            let path = checkpoint::checkpoint_path(out, trainer.step);
+            if !path.exists() {
+                checkpoint::save(&path, &trainer.checkpoint(&run))?;
+            }
+            path
+        }
+    };
+    let all = log::read_log(&log_path).unwrap_or_default();
+    let title = format!(
+        "{} — {} ({})",
+        trainer.cfg.method, trainer.scene.name, trainer.split.label
+    );
+    std::fs::write(out.join("plot.svg"), log::plot_svg(&all, &title))
+        .with_context(|| format!("writing {}", out.join("plot.svg").display()))?;
+    let secs = start.elapsed().as_secs_f64();
+    Ok(TrainReport {
+        step: trainer.step,
+        gaussians: trainer.gaussians(),
+        records,
+        checkpoint,
+        steps_per_s: (trainer.step - first) as f64 / secs.max(1e-9),
+    })
+}
+
+fn every(it: u32, n: u32) -> bool {
+    n > 0 && it % n == 0
+}
+
+/// The config as it acts: `densify.until` resolved.
+fn effective_config(cfg: &TrainConfig) -> TrainConfig {
+    let mut c = cfg.clone();
+    c.densify.until = Some(cfg.densify_until());
+    c
+}
+
+pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The run folder's run.json and config.json.
+pub fn read_run(dir: &Path) -> Result<(RunInfo, TrainConfig)> {
+    let run_path = dir.join("run.json");
+    let text = std::fs::read_to_string(&run_path).with_context(|| {
+        format!(
+            "{}: not a run folder (no run.json; train one with gsd train --out)",
+            dir.display()
+        )
+    })?;
+    let run: RunInfo =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", run_path.display()))?;
+    let cfg = TrainConfig::from_file(&dir.join("config.json"))?;
+    Ok((run, cfg))
+}
+
+/// The trained Gaussians of a run: its latest checkpoint's parameters.
+pub fn read_run_splats(dir: &Path) -> Result<(Checkpoint, PathBuf)> {
+    let p = checkpoint::latest(dir)?
+        .with_context(|| format!("{}: no ckpt_*.safetensors", dir.display()))?;
+    Ok((checkpoint::load(&p)?, p))
+}

@@ -1,0 +1,69 @@
+//! A run stopped and resumed is bit-identical to a straight run (parameters, Adam moments,
+//! densification statistics, RNG state), densification and an opacity reset included.
+
+use gsd::gpu::Gpu;
+use gsd::train::checkpoint::{self, RunInfo};
+use gsd::train::config::TrainConfig;
+use gsd::train::trainer::{self, TrainOptions};
+use std::path::Path;
+
+const ITERS: u32 = 60;
+const STOP: u32 = 30;
+
+fn config() -> TrainConfig {
+    let mut c = TrainConfig::preset("synthetic").unwrap();
+    c.iters = ITERS;
+    c.log_every = 20;
+    c.random_background = true;
+    c.sh_increase_every = 20;
+    c.densify.from = 10;
+    c.densify.interval = 10;
+    c.densify.until = Some(50);
+    c.densify.opacity_reset_interval = 40;
+    c
+}
+
+fn train(gpu: &Gpu, dir: &Path, resume: bool, stop_after: Option<u32>) {
+    let opts = TrainOptions {
+        run: RunInfo {
+            scene: "synthetic".into(),
+            views: "3".into(),
+        },
+        config: config(),
+        out: dir.to_path_buf(),
+        resume,
+        iters: Some(ITERS),
+        stop_after,
+        quiet: true,
+    };
+    trainer::train(gpu, &opts).unwrap();
+}
+
+#[test]
+fn stop_and_resume_is_bit_identical() {
+    let gpu = Gpu::new(None).unwrap();
+    let base = std::env::temp_dir().join(format!("gsd_resume_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (a, b) = (base.join("straight"), base.join("resumed"));
+    train(&gpu, &a, false, None);
+    train(&gpu, &b, false, Some(STOP));
+    assert!(checkpoint::checkpoint_path(&b, STOP).exists());
+    assert!(!checkpoint::checkpoint_path(&b, ITERS).exists());
+    train(&gpu, &b, true, None);
+    let ca = checkpoint::load(&checkpoint::checkpoint_path(&a, ITERS)).unwrap();
+    let cb = checkpoint::load(&checkpoint::checkpoint_path(&b, ITERS)).unwrap();
+    assert_eq!(ca.step, ITERS);
+    assert_eq!(cb.step, ITERS);
+    assert_eq!(ca.splats, cb.splats, "parameters differ");
+    assert_eq!(ca.adam.step, cb.adam.step);
+    assert_eq!(ca.adam.m, cb.adam.m, "Adam first moments differ");
+    assert_eq!(ca.adam.v, cb.adam.v, "Adam second moments differ");
+    assert_eq!(ca.stats, cb.stats, "densification statistics differ");
+    assert_eq!(ca.rng_state, cb.rng_state);
+    assert_eq!(ca.view_queue, cb.view_queue);
+    // The resumed log continues where the stopped one ended.
+    let log = gsd::train::log::read_log(&b.join("log.jsonl")).unwrap();
+    let steps: Vec<u32> = log.iter().map(|r| r.step).collect();
+    assert_eq!(steps, vec![20, 30, 40, 60]);
+    let _ = std::fs::remove_dir_all(&base);
+}

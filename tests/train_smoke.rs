@@ -1,0 +1,120 @@
+//! End to end on the synthetic scene: a short training run whose loss decreases, then export
+//! (PLY round trip) and eval (metrics.json, table) of that run.
+
+use gsd::gpu::Gpu;
+use gsd::train::checkpoint::RunInfo;
+use gsd::train::config::TrainConfig;
+use gsd::train::trainer::{self, TrainOptions, TrainReport};
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+const ITERS: u32 = 120;
+
+/// One shared run for the tests of this file (trained by whichever test gets here first).
+fn run() -> &'static (PathBuf, TrainReport) {
+    static RUN: OnceLock<(PathBuf, TrainReport)> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("gsd_train_smoke_{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let gpu = Gpu::new(None).expect("a GPU adapter (lavapipe)");
+        let mut config = TrainConfig::preset("synthetic").unwrap();
+        config.iters = ITERS;
+        config.log_every = 10;
+        let opts = TrainOptions {
+            run: RunInfo {
+                scene: "synthetic".into(),
+                views: "3".into(),
+            },
+            config,
+            out: dir.clone(),
+            resume: false,
+            iters: None,
+            stop_after: None,
+            quiet: true,
+        };
+        let report = trainer::train(&gpu, &opts).expect("training runs");
+        (dir, report)
+    })
+}
+
+#[test]
+fn loss_decreases_and_run_folder_is_complete() {
+    let (dir, r) = run();
+    assert_eq!(r.step, ITERS);
+    assert_eq!(r.records.len(), (ITERS / 10) as usize);
+    let first = r.records[..2].iter().map(|x| x.loss).sum::<f32>() / 2.0;
+    let last = r.records[r.records.len() - 2..]
+        .iter()
+        .map(|x| x.loss)
+        .sum::<f32>()
+        / 2.0;
+    assert!(
+        last < 0.8 * first,
+        "loss should drop: first {first} last {last}"
+    );
+    for f in ["config.json", "run.json", "log.jsonl", "plot.svg"] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    assert_eq!(
+        r.checkpoint,
+        gsd::train::checkpoint::checkpoint_path(dir, ITERS)
+    );
+    let cfg = TrainConfig::from_file(&dir.join("config.json")).unwrap();
+    assert_eq!(cfg.iters, ITERS);
+    assert!(
+        cfg.densify.until.is_some(),
+        "effective config resolves densify.until"
+    );
+    let svg = std::fs::read_to_string(dir.join("plot.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("polyline"));
+}
+
+#[test]
+fn export_round_trips_through_ply() {
+    let (dir, _) = run();
+    let ply = dir.join("export.ply");
+    let cli = <gsd::cli::Cli as clap::Parser>::try_parse_from([
+        "gsd",
+        "export",
+        "--run",
+        dir.to_str().unwrap(),
+        "--ply",
+        ply.to_str().unwrap(),
+    ])
+    .unwrap();
+    gsd::cli::run(cli).unwrap();
+    let (ckpt, _) = trainer::read_run_splats(dir).unwrap();
+    let back = gsd::splat::ply::read_ply(&ply).unwrap();
+    assert_eq!(
+        back, ckpt.splats,
+        "PLY holds exactly the checkpoint's parameters"
+    );
+}
+
+#[test]
+fn eval_writes_metrics_and_a_table() {
+    let (dir, _) = run();
+    let gpu = Gpu::new(None).unwrap();
+    let m = gsd::eval::evaluate_run(&gpu, dir).unwrap();
+    assert_eq!(m.images.len(), 3, "synthetic test views: 0, 8, 16");
+    assert_eq!(m.views, "3");
+    assert!(m.lpips.is_none());
+    assert!(m.psnr.is_finite() && m.psnr > 10.0, "PSNR {}", m.psnr);
+    assert!(m.ssim > 0.0 && m.ssim <= 1.0);
+    let mean = m.images.iter().map(|i| i.psnr).sum::<f64>() / 3.0;
+    assert!((mean - m.psnr).abs() < 1e-9);
+    let back = gsd::eval::read_metrics(dir).unwrap();
+    assert_eq!(back, m);
+    for im in &m.images {
+        let stem = im.name.clone();
+        assert!(dir.join("eval").join(format!("{stem}_pred.png")).exists());
+        assert!(dir.join("eval").join(format!("{stem}_gt.png")).exists());
+    }
+    let mut other = m.clone();
+    other.views = "6".into();
+    other.psnr += 1.0;
+    let table = gsd::eval::markdown_table(&[m, other]);
+    assert!(table.contains("3 views PSNR↑") && table.contains("6 views PSNR↑"));
+    assert!(table.contains("**mean**"));
+    assert!(table.contains("n/a"), "LPIPS is n/a, never a number");
+}
