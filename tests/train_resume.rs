@@ -7,19 +7,19 @@ use gsd::train::config::TrainConfig;
 use gsd::train::trainer::{self, TrainOptions};
 use std::path::Path;
 
-const ITERS: u32 = 60;
-const STOP: u32 = 30;
+const ITERS: u32 = 40;
+const STOP: u32 = 20;
 
 fn config() -> TrainConfig {
     let mut c = TrainConfig::preset("synthetic").unwrap();
     c.iters = ITERS;
-    c.log_every = 20;
+    c.log_every = 15;
     c.random_background = true;
-    c.sh_increase_every = 20;
-    c.densify.from = 10;
+    c.sh_increase_every = 10;
+    c.densify.from = 5;
     c.densify.interval = 10;
-    c.densify.until = Some(50);
-    c.densify.opacity_reset_interval = 40;
+    c.densify.until = Some(35);
+    c.densify.opacity_reset_interval = 30;
     c
 }
 
@@ -54,6 +54,12 @@ fn stop_and_resume_is_bit_identical() {
     let cb = checkpoint::load(&checkpoint::checkpoint_path(&b, ITERS)).unwrap();
     assert_eq!(ca.step, ITERS);
     assert_eq!(cb.step, ITERS);
+    let initial = gsd::scene::synthetic::noisy_points(&gsd::scene::synthetic::ground_truth(0), 0);
+    assert_ne!(
+        ca.splats.len(),
+        initial.positions.len(),
+        "densification should have changed the Gaussian count"
+    );
     assert_eq!(ca.splats, cb.splats, "parameters differ");
     assert_eq!(ca.adam.step, cb.adam.step);
     assert_eq!(ca.adam.m, cb.adam.m, "Adam first moments differ");
@@ -64,6 +70,6 @@ fn stop_and_resume_is_bit_identical() {
     // The resumed log continues where the stopped one ended.
     let log = gsd::train::log::read_log(&b.join("log.jsonl")).unwrap();
     let steps: Vec<u32> = log.iter().map(|r| r.step).collect();
-    assert_eq!(steps, vec![20, 30, 40, 60]);
+    assert_eq!(steps, vec![15, 20, 30, 40]);
     let _ = std::fs::remove_dir_all(&base);
 }

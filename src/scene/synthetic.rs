@@ -20,7 +20,7 @@ pub const COLS: usize = 6;
 pub const ROWS: usize = 4;
 pub const TARGET: [f32; 3] = [0.0, 0.0, 4.0];
 /// Near/far of every view (the backdrop is at z = 5).
-pub const BOUNDS: [f32; 2] = [1.8, 5.6];
+pub const BOUNDS: [f32; 2] = [2.0, 6.0];
 
 const SH_C0: f32 = 0.282_094_8;
 const OPACITY: f32 = 0.97;

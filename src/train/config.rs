@@ -66,9 +66,10 @@ pub struct LrConfig {
     pub opacities: f32,
     pub log_scales: f32,
     pub quats: f32,
-    pub adam_beta1: f32,
-    pub adam_beta2: f32,
-    pub adam_eps: f32,
+    // f64 as torch's Python floats: 1 − β from an f32 β would be off by 1e-8 relative.
+    pub adam_beta1: f64,
+    pub adam_beta2: f64,
+    pub adam_eps: f64,
 }
 
 /// Adaptive density control (3DGS `densify_and_prune`) and opacity reset.

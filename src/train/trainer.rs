@@ -13,7 +13,7 @@ use crate::render::raster::{new_stats, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::RenderSettings;
 use crate::rng::Rng;
 use crate::scene::{self, InitPoints, LoadOptions, Scene, Split, ViewCount};
-use crate::splat::densify::{self, DensifyConfig};
+use crate::splat::densify::{self, DensifyConfig, DensifyReport};
 use anyhow::{bail, Context, Result};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -100,6 +100,8 @@ pub struct Trainer<'g> {
     pub step: u32,
     rng: Rng,
     queue: Vec<usize>,
+    /// What the last densification did (for progress output), taken by the caller.
+    pub last_densify: Option<(u32, DensifyReport)>,
 }
 
 impl<'g> Trainer<'g> {
@@ -181,6 +183,10 @@ impl<'g> Trainer<'g> {
             .map(|&i| (i, gpu.buffer_from("target", &scene.views[i].image)))
             .collect();
         let grads = GpuGrads::new(gpu, &splats);
+        let mut adam = adam;
+        adam.beta1 = cfg.lr.adam_beta1;
+        adam.beta2 = cfg.lr.adam_beta2;
+        adam.eps = cfg.lr.adam_eps;
         Ok(Trainer {
             gpu,
             rast: Rasterizer::new(gpu),
@@ -198,6 +204,7 @@ impl<'g> Trainer<'g> {
             step,
             rng,
             queue,
+            last_densify: None,
         })
     }
 
@@ -334,7 +341,7 @@ impl<'g> Trainer<'g> {
             };
             // A seed per step keeps split sampling reproducible without extra state.
             let seed = self.cfg.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-            densify::densify_and_prune(
+            let report = densify::densify_and_prune(
                 self.gpu,
                 &mut self.splats,
                 &mut self.adam,
@@ -344,6 +351,7 @@ impl<'g> Trainer<'g> {
                 seed,
             )
             .with_context(|| format!("densification at step {it}"))?;
+            self.last_densify = Some((it, report));
             self.grads = GpuGrads::new(self.gpu, &self.splats);
         }
         let white = self.cfg.background == [1.0; 3] && !self.cfg.random_background;
@@ -475,6 +483,14 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
             if progress_now {
                 let sps = (it - first) as f64 / r.elapsed_s.max(1e-9);
                 eprintln!("{}", log::progress_line(&r, trainer.cfg.iters, sps));
+            }
+        }
+        if let Some((at, d)) = trainer.last_densify.take() {
+            if !opts.quiet {
+                eprintln!(
+                    "densify at step {at}: {} cloned, {} split, {} pruned: {} -> {} Gaussians",
+                    d.cloned, d.split, d.pruned, d.n_before, d.n_after
+                );
             }
         }
         let ck = trainer.cfg.checkpoint_every;
