@@ -223,7 +223,7 @@ pub fn build(gpu: &Gpu, seed: u64) -> Result<Scene> {
 
 /// Every 3rd ground-truth mean with Gaussian noise, colours from the DC term.
 pub fn noisy_points(gt: &Splats, seed: u64) -> PointCloud {
-    let mut rng = Rng::new(seed ^ 0x5eed_0f_9015);
+    let mut rng = Rng::new(seed ^ 0x5eed_0f90_15ed);
     let mut pts = PointCloud::default();
     for i in (0..gt.len()).step_by(3) {
         let m = &gt.means[3 * i..3 * i + 3];

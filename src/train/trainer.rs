@@ -329,7 +329,7 @@ impl<'g> Trainer<'g> {
         if !d.enabled || it >= self.cfg.densify_until() {
             return Ok(());
         }
-        if it > d.from && it % d.interval == 0 {
+        if it > d.from && it.is_multiple_of(d.interval) {
             let past_reset = d.opacity_reset_interval > 0 && it > d.opacity_reset_interval;
             let cfg = DensifyConfig {
                 grad_threshold: d.grad_threshold,
@@ -355,8 +355,7 @@ impl<'g> Trainer<'g> {
             self.grads = GpuGrads::new(self.gpu, &self.splats);
         }
         let white = self.cfg.background == [1.0; 3] && !self.cfg.random_background;
-        let reset_now = (d.opacity_reset_interval > 0 && it % d.opacity_reset_interval == 0)
-            || (white && it == d.from);
+        let reset_now = every(it, d.opacity_reset_interval) || (white && it == d.from);
         if reset_now {
             let mut enc = self.gpu.device.create_command_encoder(&Default::default());
             densify::reset_opacity(
@@ -494,7 +493,7 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
             }
         }
         let ck = trainer.cfg.checkpoint_every;
-        if (ck > 0 && it % ck == 0) || it == end {
+        if every(it, ck) || it == end {
             let path = checkpoint::checkpoint_path(out, it);
             checkpoint::save(&path, &trainer.checkpoint(&run))?;
             last_ckpt = Some(path);
@@ -529,7 +528,7 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
 }
 
 fn every(it: u32, n: u32) -> bool {
-    n > 0 && it % n == 0
+    n > 0 && it.is_multiple_of(n)
 }
 
 /// The config as it acts: `densify.until` resolved.
