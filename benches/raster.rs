@@ -11,8 +11,18 @@ use std::time::Instant;
 /// than wall time to other load on a shared machine.
 fn cpu_ms() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
-    let ticks = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    let fields: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
     (ticks(11) + ticks(12)) * 10.0
 }
 
@@ -26,8 +36,16 @@ fn main() {
     eprintln!("adapter: {}", gpu.info.name);
     let quick = std::env::var("GSD_BENCH_QUICK").is_ok();
     let runs = if quick { 3 } else { 10 };
-    let sizes: &[(u32, u32)] = if quick { &[(504, 378)] } else { &[(504, 378), (1008, 756)] };
-    let counts: &[usize] = if quick { &[100_000] } else { &[10_000, 100_000, 500_000] };
+    let sizes: &[(u32, u32)] = if quick {
+        &[(504, 378)]
+    } else {
+        &[(504, 378), (1008, 756)]
+    };
+    let counts: &[usize] = if quick {
+        &[100_000]
+    } else {
+        &[10_000, 100_000, 500_000]
+    };
     let s = RenderSettings::default();
     let r = Rasterizer::new(&gpu);
     for &n in counts {
@@ -77,7 +95,12 @@ fn main() {
                 p.backward(&gpu, &gs, &f, &v_img, &v_depth, &grads, &stats);
                 gpu.wait();
             }
-            let passes: Vec<String> = p.take_profile().iter().skip(10).map(|(k, v)| format!("{k}={v:.1}")).collect();
+            let passes: Vec<String> = p
+                .take_profile()
+                .iter()
+                .skip(10)
+                .map(|(k, v)| format!("{k}={v:.1}"))
+                .collect();
             println!("  passes_ms n={n} size={w}x{h} {}", passes.join(" "));
         }
     }

@@ -6,7 +6,7 @@
 //! writing partial sums per intersection slot → per-Gaussian fixed-order sum and projection
 //! backward. No float atomics: gradients are bit-reproducible on one adapter.
 
-use super::sort::RadixSort;
+use super::sort::{RadixSort, Scan};
 use super::{Camera, RenderSettings, FOV_CLAMP, TILE};
 use crate::gpu::{dispatch, Gpu};
 use crate::splat::Splats;
@@ -17,6 +17,11 @@ const COMMON: &str = include_str!("../../shaders/render/common.wgsl");
 const PROJECT: &str = include_str!("../../shaders/render/project.wgsl");
 const BIN: &str = include_str!("../../shaders/render/bin.wgsl");
 const RASTERIZE: &str = include_str!("../../shaders/render/rasterize.wgsl");
+const RASTERIZE_SG: &str = include_str!("../../shaders/render/rasterize_subgroup.wgsl");
+
+/// Compositing tile edge (pixels). gsplat's 16-px tiles still decide which pixels a splat may
+/// touch (see `raster_rect` in common.wgsl), so results are gsplat's exactly.
+pub const RTILE: u32 = 8;
 
 /// The WGSL sources of the render kernels as compiled (common prelude + family), for validation.
 pub fn shader_sources() -> Vec<(&'static str, String)> {
@@ -24,6 +29,17 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
         ("render/project", format!("{COMMON}\n{PROJECT}")),
         ("render/bin", format!("{COMMON}\n{BIN}")),
         ("render/rasterize", format!("{COMMON}\n{RASTERIZE}")),
+        (
+            "render/rasterize_subgroup",
+            format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
+        ),
+        (
+            "render/rasterize_subgroup_ppt4",
+            format!(
+                "{COMMON}\n{RASTERIZE}\n{}",
+                RASTERIZE_SG.replace("const PPT: u32 = 1u;", "const PPT: u32 = 4u;")
+            ),
+        ),
     ]
 }
 
@@ -41,6 +57,7 @@ struct Params {
     dims: [u32; 4],
     counts: [u32; 4],
     flags: [u32; 4],
+    grid16: [u32; 4],
 }
 
 /// Gaussian parameters on the GPU (same layout as [`Splats`]).
@@ -186,6 +203,11 @@ fn slice(buf: &Buffer, offset: u64, size: u64) -> BindingResource<'_> {
 
 pub struct Rasterizer {
     sort: RadixSort,
+    scan: Scan,
+    portable: bool,
+    /// Gaussians per projection chunk (default: as many as the binding limit allows).
+    chunk: Option<u32>,
+    ppt: Option<u32>,
     profile: Option<std::sync::Mutex<Profile>>,
 }
 
@@ -199,17 +221,98 @@ struct Profile {
 
 impl Rasterizer {
     pub fn new(gpu: &Gpu) -> Rasterizer {
-        Rasterizer { sort: RadixSort::new(gpu), profile: None }
+        Rasterizer {
+            sort: RadixSort::new(gpu),
+            scan: Scan::new(),
+            portable: false,
+            chunk: None,
+            ppt: None,
+            profile: None,
+        }
+    }
+
+    /// Projects in chunks of `gaussians` (a multiple of 256): what happens anyway when the
+    /// per-Gaussian buffers exceed one storage binding; tests use small chunks to check it.
+    pub fn with_chunk_size(gpu: &Gpu, gaussians: u32) -> Rasterizer {
+        assert!(
+            gaussians > 0 && gaussians % 256 == 0,
+            "chunk size must be a positive multiple of 256"
+        );
+        Rasterizer {
+            chunk: Some(gaussians),
+            ..Rasterizer::new(gpu)
+        }
+    }
+
+    /// A rasterizer that never uses subgroup operations (the fallback for adapters without
+    /// them; also `GSD_NO_SUBGROUPS=1`). Tests compare it with the subgroup kernels.
+    pub fn portable(gpu: &Gpu) -> Rasterizer {
+        Rasterizer {
+            portable: true,
+            ..Rasterizer::new(gpu)
+        }
+    }
+
+    /// Subgroup kernels need subgroups of ≥ 4 lanes (64 pixels → ≤ 16 partial sums).
+    fn subgroups(&self, gpu: &Gpu) -> bool {
+        !self.portable
+            && gpu.info.subgroups
+            && gpu.info.subgroup_min >= 4
+            && std::env::var_os("GSD_NO_SUBGROUPS").is_none()
+    }
+
+    /// Pixels per thread of the subgroup backward: 4 on CPU adapters, where a subgroup is one
+    /// SIMD vector and each reduction is costly, 1 on GPUs (`GSD_PPT` overrides: 1, 2 or 4).
+    fn pixels_per_thread(&self, gpu: &Gpu) -> u32 {
+        if let Some(p) = self.ppt {
+            return p;
+        }
+        match std::env::var("GSD_PPT").ok().and_then(|v| v.parse().ok()) {
+            Some(p @ (1 | 2 | 4)) => p,
+            _ if gpu.info.device_type == "Cpu" => 4,
+            _ => 1,
+        }
+    }
+
+    /// The subgroup kernels, specialised to this rasterizer's pixels per thread (by text:
+    /// naga 30's SPIR-V writer trips over `override` expressions in these kernels).
+    fn subgroup_pipeline(&self, gpu: &Gpu, entry: &str) -> wgpu::ComputePipeline {
+        let ppt = self.pixels_per_thread(gpu);
+        let src =
+            RASTERIZE_SG.replace("const PPT: u32 = 1u;", &format!("const PPT: u32 = {ppt}u;"));
+        gpu.pipeline(
+            &format!("render/rasterize_subgroup_ppt{ppt}"),
+            &format!("{COMMON}\n{RASTERIZE}\n{src}"),
+            entry,
+        )
+    }
+
+    /// Forces the pixels-per-thread of the subgroup backward (1, 2 or 4; tests).
+    pub fn with_pixels_per_thread(gpu: &Gpu, ppt: u32) -> Rasterizer {
+        assert!(
+            matches!(ppt, 1 | 2 | 4),
+            "pixels per thread must be 1, 2 or 4"
+        );
+        Rasterizer {
+            ppt: Some(ppt),
+            ..Rasterizer::new(gpu)
+        }
     }
 
     /// A rasterizer that records the time of every pass (see [`Rasterizer::take_profile`]).
     pub fn with_profiling(gpu: &Gpu) -> Rasterizer {
-        Rasterizer { sort: RadixSort::new(gpu), profile: Some(Default::default()) }
+        Rasterizer {
+            profile: Some(Default::default()),
+            ..Rasterizer::new(gpu)
+        }
     }
 
     /// (pass, milliseconds) since the last call, in execution order.
     pub fn take_profile(&self) -> Vec<(&'static str, f64)> {
-        self.profile.as_ref().map(|p| std::mem::take(&mut p.lock().unwrap().passes)).unwrap_or_default()
+        self.profile
+            .as_ref()
+            .map(|p| std::mem::take(&mut p.lock().unwrap().passes))
+            .unwrap_or_default()
     }
 
     fn mark(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, pass: &'static str) {
@@ -236,8 +339,8 @@ impl Rasterizer {
     ) -> Params {
         let m = &cam.world_to_camera;
         let c = cam.center();
-        let tiles_x = cam.width.div_ceil(TILE);
-        let tiles_y = cam.height.div_ceil(TILE);
+        let tiles_x = cam.width.div_ceil(RTILE);
+        let tiles_y = cam.height.div_ceil(RTILE);
         Params {
             rot: [m[0], m[1], m[2]],
             intr: [cam.fx, cam.fy, cam.cx, cam.cy],
@@ -252,12 +355,15 @@ impl Rasterizer {
                 splats.coeffs(),
             ],
             flags: [s.detach_view_dir as u32, splats.n, 0, 0],
+            grid16: [cam.width.div_ceil(TILE), cam.height.div_ceil(TILE), 0, 0],
         }
     }
 
     /// Chunks (offset, count) of the Gaussian range.
-    fn chunks(gpu: &Gpu, splats: &GpuSplats) -> Vec<(u32, u32)> {
-        let size = chunk_size(gpu, splats.sh_degree);
+    fn chunks(&self, gpu: &Gpu, splats: &GpuSplats) -> Vec<(u32, u32)> {
+        let size = self
+            .chunk
+            .unwrap_or_else(|| chunk_size(gpu, splats.sh_degree));
         let mut out = Vec::new();
         let mut off = 0;
         while off < splats.n {
@@ -282,11 +388,11 @@ impl Rasterizer {
         let n = splats.n as u64;
         let (w, h) = (cam.width, cam.height);
         let pixels = w as u64 * h as u64;
-        let tiles = w.div_ceil(TILE) * h.div_ceil(TILE);
+        let tiles = w.div_ceil(RTILE) * h.div_ceil(RTILE);
         gpu.check_binding("the projected Gaussians", 48 * n)?;
         gpu.check_binding("the output image", 16 * pixels)?;
 
-        let chunks = Self::chunks(gpu, splats);
+        let chunks = self.chunks(gpu, splats);
         let params: Vec<Buffer> = chunks
             .iter()
             .map(|&c| gpu.uniform("params", &self.params(cam, s, splats, c)))
@@ -311,11 +417,15 @@ impl Rasterizer {
         let gather = gpu.pipeline("render/bin", &bin_src, "gather_counts");
         let emit = gpu.pipeline("render/bin", &bin_src, "emit_intersections");
         let ranges_p = gpu.pipeline("render/bin", &bin_src, "tile_ranges");
-        let raster = gpu.pipeline(
-            "render/rasterize",
-            &format!("{COMMON}\n{RASTERIZE}"),
-            "rasterize_forward",
-        );
+        let raster = if self.subgroups(gpu) {
+            self.subgroup_pipeline(gpu, "rasterize_forward_subgroup")
+        } else {
+            gpu.pipeline(
+                "render/rasterize",
+                &format!("{COMMON}\n{RASTERIZE}"),
+                "rasterize_forward",
+            )
+        };
 
         let mut enc = gpu.device.create_command_encoder(&Default::default());
         self.mark(gpu, &mut enc, "start");
@@ -359,8 +469,8 @@ impl Rasterizer {
             ],
             groups,
         );
-        self.sort
-            .exclusive_scan(gpu, &mut enc, &counts_sorted, &offsets, splats.n);
+        self.scan
+            .scan(gpu, &mut enc, &counts_sorted, &offsets, splats.n);
         self.mark(gpu, &mut enc, "count_scan");
         gpu.queue.submit(Some(enc.finish()));
         // The one read-back per frame: the intersection count sizes the next buffers.
@@ -467,13 +577,17 @@ impl Rasterizer {
         stats: &Buffer,
     ) {
         let m = frame.num_intersections as u64;
-        let tiles = frame.width.div_ceil(TILE) * frame.height.div_ceil(TILE);
+        let tiles = frame.width.div_ceil(RTILE) * frame.height.div_ceil(RTILE);
         let isect_grads = gpu.buffer("isect_grads", 4 * NQ * m);
-        let raster = gpu.pipeline(
-            "render/rasterize",
-            &format!("{COMMON}\n{RASTERIZE}"),
-            "rasterize_backward",
-        );
+        let raster = if self.subgroups(gpu) {
+            self.subgroup_pipeline(gpu, "rasterize_backward_subgroup")
+        } else {
+            gpu.pipeline(
+                "render/rasterize",
+                &format!("{COMMON}\n{RASTERIZE}"),
+                "rasterize_backward",
+            )
+        };
         let project = gpu.pipeline(
             "render/project",
             &format!("{COMMON}\n{PROJECT}"),
@@ -503,7 +617,7 @@ impl Rasterizer {
         }
         self.mark(gpu, &mut enc, "rasterize_backward");
         let k3 = 12 * splats.coeffs() as u64;
-        for (&(off, cnt), pb) in Self::chunks(gpu, splats).iter().zip(&frame.params) {
+        for (&(off, cnt), pb) in self.chunks(gpu, splats).iter().zip(&frame.params) {
             let (o, c) = (off as u64, cnt as u64);
             dispatch(
                 gpu,

@@ -1,4 +1,4 @@
-//! Training: configuration, the optimisation loop, checkpoints and logs.
+//! Training: Adam on the GPU, configuration, the optimisation loop, checkpoints and logs.
 
 pub mod adam;
 pub mod checkpoint;
