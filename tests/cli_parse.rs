@@ -80,6 +80,21 @@ fn bad_values_are_errors_not_panics() {
         run(&["gsd", "eval", "--run", "/no/run"]).unwrap_err()
     );
     assert!(e.contains("/no/run"), "{e}");
+    // A folder that already holds a run is not overwritten by accident.
+    let dir = std::env::temp_dir().join(format!("gsd_cli_existing_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("ckpt_000010.safetensors"), b"x").unwrap();
+    let e = format!(
+        "{:#}",
+        run(&["gsd", "train", "--out", dir.to_str().unwrap()]).unwrap_err()
+    );
+    assert!(e.contains("--resume"), "{e}");
+    let e = format!(
+        "{:#}",
+        run(&["gsd", "train", "--resume", "--out", dir.to_str().unwrap()]).unwrap_err()
+    );
+    assert!(e.contains("ckpt_000010.safetensors"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

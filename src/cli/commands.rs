@@ -156,6 +156,13 @@ pub fn info_scene(_adapter: Option<&str>, scene_name: &str, a: &InfoArgs) -> Res
     let split = scene::make_split(&scene, views)?;
     let points = trainer::initial_points(&scene, &split, &cfg)?;
     print!("{}", scene::describe(&scene, &split, &points));
+    println!(
+        "config: {preset} (init {}, resolution {}, background {:?})",
+        cfg.init,
+        cfg.resolution
+            .map_or("format default".to_string(), |r| format!("1/{r}")),
+        cfg.background
+    );
     Ok(())
 }
 

@@ -416,6 +416,15 @@ pub struct TrainReport {
 pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
     let out = &opts.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if !opts.resume {
+        if let Some(p) = checkpoint::latest(out)? {
+            bail!(
+                "{} already holds a run ({}): pass --resume to continue it, or another --out",
+                out.display(),
+                p.display()
+            );
+        }
+    }
     let resume_from = if opts.resume {
         let p = checkpoint::latest(out)?
             .with_context(|| format!("--resume: no ckpt_*.safetensors in {}", out.display()))?;
