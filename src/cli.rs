@@ -67,6 +67,7 @@ pub struct TrainArgs {
     /// Schedule length (steps).
     #[arg(long)]
     pub iters: Option<u32>,
+    /// Seed of the view shuffle, random points and backgrounds, and split samples.
     #[arg(long)]
     pub seed: Option<u64>,
     /// Override any config value: KEY=VALUE with a dotted key, e.g. lr.opacities=0.02.

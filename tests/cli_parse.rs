@@ -80,6 +80,11 @@ fn bad_values_are_errors_not_panics() {
         run(&["gsd", "eval", "--run", "/no/run"]).unwrap_err()
     );
     assert!(e.contains("/no/run"), "{e}");
+    let e = format!(
+        "{:#}",
+        run(&["gsd", "info", "--scene", "synthetic:x"]).unwrap_err()
+    );
+    assert!(e.contains("synthetic:x"), "{e}");
     // A folder that already holds a run is not overwritten by accident.
     let dir = std::env::temp_dir().join(format!("gsd_cli_existing_{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

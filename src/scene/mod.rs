@@ -163,7 +163,7 @@ impl Default for LoadOptions {
 /// Loads a scene by bare name (under the data root) or by path.
 pub fn load_scene(name_or_path: &str, opts: &LoadOptions) -> Result<Scene> {
     if is_synthetic_name(name_or_path) || opts.format == Some(SceneFormat::Synthetic) {
-        return synthetic::load(synthetic_seed(name_or_path));
+        return synthetic::load(synthetic_seed(name_or_path)?);
     }
     let dir = resolve_scene_dir(name_or_path)?;
     let format = match opts.format {
@@ -192,11 +192,14 @@ pub fn is_synthetic_name(name: &str) -> bool {
     (name == "synthetic" || name.starts_with("synthetic:")) && !Path::new(name).is_dir()
 }
 
-/// The seed of `synthetic:SEED` (0 for plain `synthetic` or an unreadable seed).
-pub fn synthetic_seed(name: &str) -> u64 {
-    name.strip_prefix("synthetic:")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0)
+/// The seed of `synthetic:SEED` (0 for plain `synthetic`).
+pub fn synthetic_seed(name: &str) -> Result<u64> {
+    match name.strip_prefix("synthetic:") {
+        None => Ok(0),
+        Some(s) => s.parse().with_context(|| {
+            format!("scene {name:?}: the seed after \"synthetic:\" must be a number")
+        }),
+    }
 }
 
 /// Last path component, used as the scene name (cache folder key).

@@ -23,7 +23,7 @@ use wgpu::Buffer;
 /// Loads the scene of a run with the config's resolution and background.
 pub fn load_scene(gpu: &Gpu, run: &RunInfo, cfg: &TrainConfig) -> Result<Scene> {
     if scene::is_synthetic_name(&run.scene) {
-        return scene::synthetic::build(gpu, scene::synthetic_seed(&run.scene));
+        return scene::synthetic::build(gpu, scene::synthetic_seed(&run.scene)?);
     }
     let opts = LoadOptions {
         resolution: cfg.resolution,
