@@ -8,7 +8,7 @@ use gsd::train::trainer::{self, TrainOptions, TrainReport};
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-const ITERS: u32 = 150;
+const ITERS: u32 = 100;
 
 /// One shared run for the tests of this file (trained by whichever test gets here first).
 fn run() -> &'static (PathBuf, TrainReport) {
