@@ -1,5 +1,6 @@
 //! gsd: few-shot 3D Gaussian Splatting with Guidance Score Distillation on wgpu.
 pub mod cli;
+pub mod eval;
 pub mod gpu;
 pub mod loss;
 pub mod render;

@@ -1,3 +1,7 @@
-//! Optimisation of the Gaussian parameters: Adam on the GPU.
+//! Training: Adam on the GPU, configuration, the optimisation loop, checkpoints and logs.
 
 pub mod adam;
+pub mod checkpoint;
+pub mod config;
+pub mod log;
+pub mod trainer;
