@@ -2,6 +2,7 @@
 pub mod cli;
 pub mod gpu;
 pub mod loss;
+pub mod prior;
 pub mod render;
 pub mod rng;
 pub mod scene;

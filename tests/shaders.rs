@@ -27,6 +27,7 @@ fn wgsl_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
 fn every_wgsl_file_validates() {
     let mut composed = gsd::render::raster::shader_sources();
     composed.extend(gsd::loss::shader_sources());
+    composed.extend(gsd::prior::shader_sources());
     for (name, src) in &composed {
         validate(name, src);
     }

@@ -13,6 +13,7 @@
 //! Evaluation (CPU, f64): [`psnr`] and [`ssim_skimage`] (scikit-image's definition, which
 //! differs from the training one at the borders: reflect padding and a 5-pixel crop).
 
+pub mod depth;
 pub mod ssim;
 
 pub use ssim::{psnr, ssim_3dgs, ssim_skimage};
@@ -32,7 +33,7 @@ const TILE: u32 = 16;
 
 /// The WGSL sources of the loss kernels as compiled, for validation.
 pub fn shader_sources() -> Vec<(&'static str, String)> {
-    vec![(SHADER, SSIM_WGSL.to_string())]
+    vec![(SHADER, SSIM_WGSL.to_string()), depth::shader_source()]
 }
 
 #[repr(C)]

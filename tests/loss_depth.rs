@@ -1,0 +1,260 @@
+//! Depth correlation loss (paper Eq. 13-14) on the GPU against the CPU f64 reference and
+//! finite differences of it.
+
+use gsd::gpu::Gpu;
+use gsd::loss::depth::{
+    depth_loss_f64, read_depth_loss, DepthLoss, DepthLossConfig, DepthSpace, MonoDepth,
+};
+use gsd::rng::Rng;
+
+fn gpu() -> Gpu {
+    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
+}
+
+struct Case {
+    w: u32,
+    h: u32,
+    depth: Vec<f32>,
+    img: Vec<f32>,
+    mono: Vec<f32>,
+    mask: Vec<f32>,
+}
+
+/// A smooth depth field correlated (not perfectly) with an inverse-depth-like mono map;
+/// alpha in (0, 1], some pixels below the threshold; a random mask.
+fn case(w: u32, h: u32, seed: u64) -> Case {
+    let mut rng = Rng::new(seed);
+    let px = (w * h) as usize;
+    let (mut depth, mut img, mut mono, mut mask) = (vec![], vec![], vec![], vec![]);
+    for p in 0..px {
+        let (x, y) = ((p % w as usize) as f32, (p / w as usize) as f32);
+        let z = 3.0 + (0.21 * x).sin() + 0.7 * (0.13 * y).cos() + 0.2 * rng.normal();
+        let a = if rng.uniform() < 0.1 {
+            rng.range(0.0, 0.4)
+        } else {
+            rng.range(0.6, 1.0)
+        };
+        depth.push(a * z);
+        img.extend_from_slice(&[rng.uniform(), rng.uniform(), rng.uniform(), a]);
+        mono.push(1.0 / z + 0.02 * rng.normal() + 0.5);
+        mask.push((rng.uniform() > 0.15) as u8 as f32);
+    }
+    Case {
+        w,
+        h,
+        depth,
+        img,
+        mono,
+        mask,
+    }
+}
+
+fn f64s(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+struct GpuResult {
+    loss: f32,
+    pcc: f32,
+    valid: u32,
+    grad_depth: Vec<f32>,
+    grad_img: Vec<f32>,
+}
+
+fn run(gpu: &Gpu, c: &Case, masked: bool, cfg: &DepthLossConfig) -> GpuResult {
+    let l = DepthLoss::new(gpu);
+    let d = gpu.buffer_from("depth", &c.depth);
+    let i = gpu.buffer_from("img", &c.img);
+    let m = gpu.buffer_from("mono", &c.mono);
+    let k = gpu.buffer_from("mask", &c.mask);
+    let mut enc = gpu.device.create_command_encoder(&Default::default());
+    let out = l
+        .forward_backward(
+            gpu,
+            &mut enc,
+            &d,
+            &i,
+            &m,
+            masked.then_some(&k),
+            c.w,
+            c.h,
+            cfg,
+        )
+        .unwrap();
+    gpu.queue.submit(Some(enc.finish()));
+    let v = read_depth_loss(gpu, &out);
+    let px = (c.w * c.h) as usize;
+    GpuResult {
+        loss: v.loss,
+        pcc: v.pcc,
+        valid: v.valid,
+        grad_depth: gpu.read(&out.grad_depth, px),
+        grad_img: gpu.read(&out.grad_img, 4 * px),
+    }
+}
+
+fn configs() -> Vec<DepthLossConfig> {
+    let mut v = vec![];
+    for space in [DepthSpace::Normalised { alpha_min: 0.5 }, DepthSpace::Raw] {
+        for mono in [MonoDepth::AsGiven, MonoDepth::Inverse] {
+            v.push(DepthLossConfig {
+                space,
+                mono,
+                weight: 0.7,
+            });
+        }
+    }
+    v
+}
+
+fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| y * y).sum();
+    (num / den.max(1e-300)).sqrt()
+}
+
+#[test]
+fn value_and_gradient_match_the_f64_reference() {
+    let gpu = gpu();
+    for (w, h) in [(37, 23), (64, 64), (301, 211)] {
+        let c = case(w, h, (w * h) as u64);
+        for masked in [false, true] {
+            for cfg in configs() {
+                let g = run(&gpu, &c, masked, &cfg);
+                let mask = masked.then(|| f64s(&c.mask));
+                let r = depth_loss_f64(
+                    &f64s(&c.depth),
+                    &f64s(&c.img),
+                    &f64s(&c.mono),
+                    mask.as_deref(),
+                    &cfg,
+                );
+                let what = format!("{w}x{h} masked={masked} {cfg:?}");
+                assert_eq!(g.valid as usize, r.valid, "{what}: valid pixels");
+                assert!(
+                    (g.loss as f64 - r.loss).abs() < 1e-5 + 1e-4 * r.loss.abs(),
+                    "{what}: loss {} vs {}",
+                    g.loss,
+                    r.loss
+                );
+                assert!((g.pcc as f64 - r.pcc).abs() < 1e-5, "{what}: pcc");
+                let e = rel_err(&f64s(&g.grad_depth), &r.grad_depth);
+                assert!(e < 1e-3, "{what}: ∂L/∂depth rel err {e:.2e}");
+                let ga: Vec<f64> = g.grad_img.chunks(4).map(|p| p[3] as f64).collect();
+                assert!(
+                    g.grad_img.chunks(4).all(|p| p[..3] == [0.0; 3]),
+                    "{what}: rgb gradient"
+                );
+                if matches!(cfg.space, DepthSpace::Raw) {
+                    assert!(ga.iter().all(|&v| v == 0.0), "{what}: alpha gradient");
+                } else {
+                    let e = rel_err(&ga, &r.grad_alpha);
+                    assert!(e < 1e-3, "{what}: ∂L/∂alpha rel err {e:.2e}");
+                }
+                println!("{what}: loss {} pcc {} ok", g.loss, g.pcc);
+            }
+        }
+    }
+}
+
+#[test]
+fn gradient_matches_finite_differences() {
+    let gpu = gpu();
+    let c = case(19, 13, 3);
+    for cfg in configs() {
+        let g = run(&gpu, &c, true, &cfg);
+        let (mut depth, mut img) = (f64s(&c.depth), f64s(&c.img));
+        let (mono, mask) = (f64s(&c.mono), f64s(&c.mask));
+        let loss = |d: &[f64], i: &[f64]| depth_loss_f64(d, i, &mono, Some(&mask), &cfg).loss;
+        let eps = 1e-6;
+        let px = depth.len();
+        let (mut fd_d, mut fd_a) = (vec![0.0; px], vec![0.0; px]);
+        for p in 0..px {
+            let v = depth[p];
+            depth[p] = v + eps;
+            let up = loss(&depth, &img);
+            depth[p] = v - eps;
+            let dn = loss(&depth, &img);
+            depth[p] = v;
+            fd_d[p] = (up - dn) / (2.0 * eps);
+            let a = img[4 * p + 3];
+            img[4 * p + 3] = a + eps;
+            let up = loss(&depth, &img);
+            img[4 * p + 3] = a - eps;
+            let dn = loss(&depth, &img);
+            img[4 * p + 3] = a;
+            fd_a[p] = (up - dn) / (2.0 * eps);
+        }
+        let e = rel_err(&f64s(&g.grad_depth), &fd_d);
+        assert!(e < 1e-3, "{cfg:?}: ∂L/∂depth vs FD rel err {e:.2e}");
+        let ga: Vec<f64> = g.grad_img.chunks(4).map(|p| p[3] as f64).collect();
+        let e = rel_err(&ga, &fd_a);
+        if matches!(cfg.space, DepthSpace::Raw) {
+            assert!(fd_a.iter().all(|&v| v == 0.0));
+        } else {
+            assert!(e < 1e-3, "{cfg:?}: ∂L/∂alpha vs FD rel err {e:.2e}");
+        }
+    }
+}
+
+#[test]
+fn masked_pixels_do_not_count() {
+    let gpu = gpu();
+    let mut c = case(41, 17, 11);
+    let cfg = DepthLossConfig::default();
+    let before = run(&gpu, &c, true, &cfg);
+    // Garbage where the mask is 0 must change nothing.
+    for p in 0..c.mask.len() {
+        if c.mask[p] == 0.0 {
+            c.depth[p] = 1e6;
+            c.mono[p] = -42.0;
+        }
+    }
+    let after = run(&gpu, &c, true, &cfg);
+    assert_eq!(before.loss, after.loss);
+    assert_eq!(before.valid, after.valid);
+    assert_eq!(before.grad_depth, after.grad_depth);
+    for p in 0..c.mask.len() {
+        if c.mask[p] == 0.0 {
+            assert_eq!(after.grad_depth[p], 0.0);
+            assert_eq!(after.grad_img[4 * p + 3], 0.0);
+        }
+    }
+}
+
+#[test]
+fn perfect_correlation_and_degenerate_maps() {
+    let gpu = gpu();
+    let mut c = case(33, 9, 4);
+    let cfg = DepthLossConfig {
+        space: DepthSpace::Raw,
+        mono: MonoDepth::AsGiven,
+        weight: 1.0,
+    };
+    // mono an affine function of the depth: PCC 1, loss 0
+    c.mono = c.depth.iter().map(|d| 2.0 * d - 1.0).collect();
+    let g = run(&gpu, &c, false, &cfg);
+    assert!(
+        g.loss.abs() < 1e-5 && (g.pcc - 1.0).abs() < 1e-5,
+        "{} {}",
+        g.loss,
+        g.pcc
+    );
+    // a constant map: PCC undefined, no loss and no gradient
+    c.mono = vec![0.3; c.mono.len()];
+    let g = run(&gpu, &c, false, &cfg);
+    assert_eq!(g.loss, 0.0);
+    assert!(g.grad_depth.iter().all(|&v| v == 0.0));
+}
+
+#[test]
+fn deterministic() {
+    let gpu = gpu();
+    let c = case(257, 129, 8);
+    let cfg = DepthLossConfig::default();
+    let a = run(&gpu, &c, true, &cfg);
+    let b = run(&gpu, &c, true, &cfg);
+    assert_eq!(a.loss.to_bits(), b.loss.to_bits());
+    assert_eq!(a.grad_depth, b.grad_depth);
+    assert_eq!(a.grad_img, b.grad_img);
+}
