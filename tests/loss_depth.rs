@@ -96,7 +96,7 @@ fn run(gpu: &Gpu, c: &Case, masked: bool, cfg: &DepthLossConfig) -> GpuResult {
 fn configs() -> Vec<DepthLossConfig> {
     let mut v = vec![];
     for space in [DepthSpace::Normalised { alpha_min: 0.5 }, DepthSpace::Raw] {
-        for mono in [MonoDepth::AsGiven, MonoDepth::Inverse] {
+        for mono in [MonoDepth::AsGiven, MonoDepth::Negated, MonoDepth::Inverse] {
             v.push(DepthLossConfig {
                 space,
                 mono,
@@ -186,12 +186,14 @@ fn gradient_matches_finite_differences() {
             fd_a[p] = (up - dn) / (2.0 * eps);
         }
         let e = rel_err(&f64s(&g.grad_depth), &fd_d);
+        println!("{cfg:?}: ∂L/∂depth vs FD rel err {e:.2e}");
         assert!(e < 1e-3, "{cfg:?}: ∂L/∂depth vs FD rel err {e:.2e}");
         let ga: Vec<f64> = g.grad_img.chunks(4).map(|p| p[3] as f64).collect();
         let e = rel_err(&ga, &fd_a);
         if matches!(cfg.space, DepthSpace::Raw) {
             assert!(fd_a.iter().all(|&v| v == 0.0));
         } else {
+            println!("{cfg:?}: ∂L/∂alpha vs FD rel err {e:.2e}");
             assert!(e < 1e-3, "{cfg:?}: ∂L/∂alpha vs FD rel err {e:.2e}");
         }
     }
@@ -245,6 +247,23 @@ fn perfect_correlation_and_degenerate_maps() {
     let g = run(&gpu, &c, false, &cfg);
     assert_eq!(g.loss, 0.0);
     assert!(g.grad_depth.iter().all(|&v| v == 0.0));
+}
+
+#[test]
+fn negated_mono_flips_the_correlation() {
+    let gpu = gpu();
+    let c = case(50, 30, 6);
+    let cfg = |mono| DepthLossConfig {
+        mono,
+        ..Default::default()
+    };
+    let a = run(&gpu, &c, true, &cfg(MonoDepth::AsGiven));
+    let n = run(&gpu, &c, true, &cfg(MonoDepth::Negated));
+    let i = run(&gpu, &c, true, &cfg(MonoDepth::Inverse));
+    // The synthetic mono map is an inverse depth: negated and inverted both correlate
+    // positively with the rendered depth, as given negatively.
+    assert!((a.pcc + n.pcc).abs() < 1e-5, "{} vs {}", a.pcc, n.pcc);
+    assert!(n.pcc > 0.5 && i.pcc > 0.5 && a.pcc < -0.5);
 }
 
 #[test]

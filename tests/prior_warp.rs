@@ -207,7 +207,7 @@ fn nearest_depth_wins_and_is_deterministic() {
         .iter()
         .zip(&c)
         .all(|(x, y)| (x - y).abs() <= 1e-6 * y.abs()));
-    assert!(a.iter().any(|&v| v == 2.0) && a.iter().any(|&v| v == 8.0));
+    assert!(a.contains(&2.0) && a.contains(&8.0));
 }
 
 #[test]

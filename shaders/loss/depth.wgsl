@@ -13,7 +13,7 @@
 // No atomics anywhere, so the result does not depend on scheduling.
 
 struct DepthParams {
-    // width, height, workgroups of 256 pixels, flags (1: normalised, 2: 1/mono, 4: mask)
+    // width, height, workgroups of 256 pixels, flags (1: normalised, 2: 1/mono, 4: mask, 8: -mono)
     dims: vec4<u32>,
     // alpha_min, weight, smallest mono value inverted, unused
     coef: vec4<f32>,
@@ -43,6 +43,7 @@ const WG: u32 = 256u;
 const NORMALISED: u32 = 1u;
 const INVERSE: u32 = 2u;
 const MASKED: u32 = 4u;
+const NEGATED: u32 = 8u;
 
 var<workgroup> s_red: array<vec4<f32>, WG>;
 
@@ -79,6 +80,9 @@ fn sample(p: u32) -> Sample {
     if (has(INVERSE)) {
         if (!(s.m > P.coef.z)) { return s; }
         s.m = 1.0 / s.m;
+    }
+    if (has(NEGATED)) {
+        s.m = -s.m;
     }
     s.valid = finite(s.d) && finite(s.m);
     return s;

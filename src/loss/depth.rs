@@ -8,11 +8,13 @@
 //!   valid where alpha > `alpha_min`; the default) or the raw alpha-weighted Σwᵢzᵢ the
 //!   rasterizer outputs (defined everywhere, but it mixes coverage into the depth: a
 //!   half-transparent pixel reads as half as deep).
-//! - [`MonoDepth`]: DPT predicts relative *inverse* depth. FSGS correlates the rendered depth
-//!   with the DPT output directly ([`MonoDepth::AsGiven`], the default, which drives PCC
-//!   towards −1 for an inverse map, so FSGS's sign convention works out only because
-//!   depth and disparity are anti-correlated); [`MonoDepth::Inverse`] correlates with 1/m
-//!   instead, which is the geometrically consistent choice for an inverse-depth network.
+//! - [`MonoDepth`]: DPT predicts relative *inverse* depth (disparity). FSGS correlates the
+//!   rendered depth with the DPT output directly, without inverting it: its loss is
+//!   min(1 − PCC(−m, d), 1 − PCC(1/(m + 200), d)), whose first term is [`MonoDepth::Negated`]
+//!   (PCC is affine-invariant, so −m is "m as given" up to the sign that makes near ↔ near).
+//!   [`MonoDepth::AsGiven`] correlates with m itself (for a map that is already depth), and
+//!   [`MonoDepth::Inverse`] with 1/m, the geometrically consistent reading of a disparity map.
+//!   The default is `Negated`, FSGS's choice for DPT output.
 //!
 //! The gradient is returned with respect to the rasterizer's outputs: ∂L/∂depth [H*W] and
 //! ∂L/∂img [H*W*4] with ∂L/∂alpha in channel 3 (rgb 0; all 0 with [`DepthSpace::Raw`]), for
@@ -45,8 +47,10 @@ pub enum DepthSpace {
 /// How the monocular map is read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MonoDepth {
-    /// Correlate with the map as given (FSGS with DPT output).
+    /// Correlate with the map as given (a depth map).
     AsGiven,
+    /// Correlate with −m: a disparity map read as given up to its sign (FSGS with DPT).
+    Negated,
     /// The map is inverse depth: correlate with 1/m (pixels with m ≤ 1e-8 excluded).
     Inverse,
 }
@@ -63,7 +67,7 @@ impl Default for DepthLossConfig {
     fn default() -> Self {
         DepthLossConfig {
             space: DepthSpace::Normalised { alpha_min: 0.5 },
-            mono: MonoDepth::AsGiven,
+            mono: MonoDepth::Negated,
             weight: 1.0,
         }
     }
@@ -276,14 +280,14 @@ fn params(w: u32, h: u32, groups: u32, masked: bool, cfg: &DepthLossConfig) -> P
         DepthSpace::Normalised { alpha_min } => (1, alpha_min),
         DepthSpace::Raw => (0, 0.0),
     };
-    let inverse = (cfg.mono == MonoDepth::Inverse) as u32;
+    // flag bits as in depth.wgsl
+    let mono = match cfg.mono {
+        MonoDepth::AsGiven => 0,
+        MonoDepth::Inverse => 2,
+        MonoDepth::Negated => 8,
+    };
     Params {
-        dims: [
-            w,
-            h,
-            groups,
-            normalised | inverse << 1 | (masked as u32) << 2,
-        ],
+        dims: [w, h, groups, normalised | mono | (masked as u32) << 2],
         coef: [alpha_min, cfg.weight, MONO_MIN, 0.0],
     }
 }
@@ -358,13 +362,14 @@ fn sample_f64(
     mask: Option<&[f64]>,
     cfg: &DepthLossConfig,
 ) -> Option<(usize, f64, f64, f64)> {
-    if mask.is_some_and(|m| !(m[p] > 0.5)) {
+    // NaN counts as invalid, as in the kernel's `!(x > t)`.
+    if mask.is_some_and(|m| m[p].is_nan() || m[p] <= 0.5) {
         return None;
     }
     let (d, alpha) = match cfg.space {
         DepthSpace::Normalised { alpha_min } => {
             let a = img[4 * p + 3];
-            if !(a > alpha_min as f64) {
+            if a.is_nan() || a <= alpha_min as f64 {
                 return None;
             }
             (depth[p] / a, a)
@@ -373,6 +378,7 @@ fn sample_f64(
     };
     let m = match cfg.mono {
         MonoDepth::AsGiven => mono[p],
+        MonoDepth::Negated => -mono[p],
         MonoDepth::Inverse if mono[p] > MONO_MIN as f64 => 1.0 / mono[p],
         MonoDepth::Inverse => return None,
     };

@@ -68,6 +68,7 @@ impl DepthWarp {
 
     /// The normalised depth Σwz / alpha of a render ([H*W] `depth`, [H*W*4] `img`), 0 (no
     /// depth) where alpha ≤ `alpha_min`: the input [`Self::warp`] expects.
+    #[allow(clippy::too_many_arguments)]
     pub fn normalised_depth(
         &self,
         gpu: &Gpu,
@@ -230,7 +231,7 @@ pub fn warp_depth_cpu(depth: &[f32], src: &Camera, dst: &Camera) -> (Vec<f32>, V
             d,
         ];
         let xt = rel.map(|r| r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + r[3]);
-        if !(xt[2] > NEAR as f64) {
+        if xt[2].is_nan() || xt[2] <= NEAR as f64 {
             continue;
         }
         let ut = (dst.fx as f64 * xt[0] / xt[2] + dst.cx as f64).floor();
@@ -299,7 +300,7 @@ pub fn align_scale_shift(
     let my = pairs.iter().map(|p| p.1).sum::<f64>() / n;
     let sxx: f64 = pairs.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
     let sxy: f64 = pairs.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-    if !(sxx > 0.0) {
+    if sxx.is_nan() || sxx <= 0.0 {
         return None;
     }
     let scale = sxy / sxx;
