@@ -116,7 +116,7 @@ fn rel_err(a: &[f64], b: &[f64]) -> f64 {
 #[test]
 fn value_and_gradient_match_the_f64_reference() {
     let gpu = gpu();
-    for (w, h) in [(37, 23), (64, 64), (301, 211)] {
+    for (w, h) in [(37, 23), (64, 64), (301, 211), (509, 263)] {
         let c = case(w, h, (w * h) as u64);
         for masked in [false, true] {
             for cfg in configs() {
@@ -276,4 +276,107 @@ fn deterministic() {
     assert_eq!(a.loss.to_bits(), b.loss.to_bits());
     assert_eq!(a.grad_depth, b.grad_depth);
     assert_eq!(a.grad_img, b.grad_img);
+}
+
+/// The gradients handed to the rasterizer (∂L/∂depth and ∂L/∂alpha in channel 3) give the
+/// Gaussians' gradients of the depth loss: GPU forward + loss + rasterizer backward against
+/// finite differences of the f64 reference renderer + f64 loss.
+#[test]
+fn gradient_through_the_rasterizer_matches_finite_differences() {
+    use gsd::render::raster::{new_stats, GpuGrads, GpuSplats, Rasterizer};
+    use gsd::render::reference::{render_params, RefParams};
+    use gsd::render::RenderSettings;
+    let gpu = gpu();
+    let (mut splats, cam) = gsd::splat::demo::random_scene(5, 24, 40, 32);
+    for v in splats.log_scales.iter_mut() {
+        *v += 1.8;
+    }
+    for v in splats.opacities.iter_mut() {
+        *v += 1.0;
+    }
+    let s = RenderSettings::default();
+    let px = (cam.width * cam.height) as usize;
+    // an unrelated smooth "mono" map
+    let mono: Vec<f32> = (0..px)
+        .map(|p| 0.3 + ((p % 40) as f32 * 0.2).sin() * 0.1 + (p / 40) as f32 * 0.01)
+        .collect();
+    for cfg in [
+        DepthLossConfig {
+            space: DepthSpace::Normalised { alpha_min: 0.3 },
+            mono: MonoDepth::Inverse,
+            weight: 1.0,
+        },
+        DepthLossConfig {
+            space: DepthSpace::Raw,
+            mono: MonoDepth::Negated,
+            weight: 1.0,
+        },
+    ] {
+        let r = Rasterizer::new(&gpu);
+        let gs = GpuSplats::upload(&gpu, &splats).unwrap();
+        let f = r.forward(&gpu, &gs, &cam, &s).unwrap();
+        let m = gpu.buffer_from("mono", &mono);
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        let out = DepthLoss::new(&gpu)
+            .forward_backward(
+                &gpu, &mut enc, &f.depth, &f.img, &m, None, cam.width, cam.height, &cfg,
+            )
+            .unwrap();
+        gpu.queue.submit(Some(enc.finish()));
+        let grads = GpuGrads::new(&gpu, &gs);
+        let stats = new_stats(&gpu, gs.n);
+        r.backward(
+            &gpu,
+            &gs,
+            &f,
+            &out.grad_img,
+            &out.grad_depth,
+            &grads,
+            &stats,
+        );
+        let g = grads.download(&gpu, &gs);
+
+        let mono64 = f64s(&mono);
+        let loss = |p: &RefParams| {
+            let o = render_params(p, &cam, &s);
+            let img: Vec<f64> = o
+                .rgb
+                .chunks(3)
+                .zip(&o.alpha)
+                .flat_map(|(c, &a)| [c[0], c[1], c[2], a])
+                .collect();
+            depth_loss_f64(&o.depth, &img, &mono64, None, &cfg).loss
+        };
+        let base = RefParams::from_splats(&splats);
+        let h = 1e-5;
+        let fd = |get: fn(&mut RefParams) -> &mut Vec<f64>| {
+            let mut work = base.clone();
+            let n = get(&mut work).len();
+            (0..n)
+                .map(|e| {
+                    let x0 = get(&mut work)[e];
+                    get(&mut work)[e] = x0 + h;
+                    let up = loss(&work);
+                    get(&mut work)[e] = x0 - h;
+                    let dn = loss(&work);
+                    get(&mut work)[e] = x0;
+                    (up - dn) / (2.0 * h)
+                })
+                .collect::<Vec<f64>>()
+        };
+        let checks: [(&str, &Vec<f32>, fn(&mut RefParams) -> &mut Vec<f64>); 4] = [
+            ("means", &g.means, |p| &mut p.means),
+            ("log_scales", &g.log_scales, |p| &mut p.log_scales),
+            ("quats", &g.quats, |p| &mut p.quats),
+            ("opacities", &g.opacities, |p| &mut p.opacities),
+        ];
+        for (name, ours, get) in checks {
+            let e = rel_err(&f64s(ours), &fd(get));
+            println!("{cfg:?} {name}: rel err {e:.2e}");
+            assert!(
+                e < 1e-3,
+                "{cfg:?} {name}: rel err {e:.2e} vs finite differences"
+            );
+        }
+    }
 }
