@@ -278,6 +278,9 @@ fn deterministic() {
     assert_eq!(a.grad_img, b.grad_img);
 }
 
+/// One parameter array of the f64 reference.
+type Field = fn(&mut gsd::render::reference::RefParams) -> &mut Vec<f64>;
+
 /// The gradients handed to the rasterizer (∂L/∂depth and ∂L/∂alpha in channel 3) give the
 /// Gaussians' gradients of the depth loss: GPU forward + loss + rasterizer backward against
 /// finite differences of the f64 reference renderer + f64 loss.
@@ -349,7 +352,7 @@ fn gradient_through_the_rasterizer_matches_finite_differences() {
         };
         let base = RefParams::from_splats(&splats);
         let h = 1e-5;
-        let fd = |get: fn(&mut RefParams) -> &mut Vec<f64>| {
+        let fd = |get: Field| {
             let mut work = base.clone();
             let n = get(&mut work).len();
             (0..n)
@@ -364,7 +367,7 @@ fn gradient_through_the_rasterizer_matches_finite_differences() {
                 })
                 .collect::<Vec<f64>>()
         };
-        let checks: [(&str, &Vec<f32>, fn(&mut RefParams) -> &mut Vec<f64>); 4] = [
+        let checks: [(&str, &Vec<f32>, Field); 4] = [
             ("means", &g.means, |p| &mut p.means),
             ("log_scales", &g.log_scales, |p| &mut p.log_scales),
             ("quats", &g.quats, |p| &mut p.quats),
