@@ -11,7 +11,8 @@
 //! - [`MonoDepth`]: DPT predicts relative *inverse* depth (disparity). FSGS correlates the
 //!   rendered depth with the DPT output directly, without inverting it: its loss is
 //!   min(1 − PCC(−m, d), 1 − PCC(1/(m + 200), d)), whose first term is [`MonoDepth::Negated`]
-//!   (PCC is affine-invariant, so −m is "m as given" up to the sign that makes near ↔ near).
+//!   (PCC ignores any positive scale and shift of m, so only the sign matters: negated
+//!   disparity, like depth, is small for near pixels).
 //!   [`MonoDepth::AsGiven`] correlates with m itself (for a map that is already depth), and
 //!   [`MonoDepth::Inverse`] with 1/m, the geometrically consistent reading of a disparity map.
 //!   The default is `Negated`, FSGS's choice for DPT output.
@@ -19,7 +20,9 @@
 //! The gradient is returned with respect to the rasterizer's outputs: ∂L/∂depth [H*W] and
 //! ∂L/∂img [H*W*4] with ∂L/∂alpha in channel 3 (rgb 0; all 0 with [`DepthSpace::Raw`]), for
 //! the caller to add to the photometric gradients. Deterministic: fixed-order reductions, no
-//! atomics. [`depth_loss_f64`] is the CPU reference.
+//! atomics. Where PCC is undefined (fewer than two valid pixels, or either map constant over
+//! them) the loss and gradient are 0. Which pixels are valid is not differentiated.
+//! [`depth_loss_f64`] is the CPU reference.
 
 use crate::gpu::{dispatch, Gpu};
 use anyhow::{ensure, Result};
