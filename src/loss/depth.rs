@@ -17,8 +17,8 @@
 //!   [`MonoDepth::Inverse`] with 1/m, the geometrically consistent reading of a disparity map.
 //!   The default is `Negated`, FSGS's choice for DPT output.
 //!
-//! The gradient is returned with respect to the rasterizer's outputs: ∂L/∂depth [H*W] and
-//! ∂L/∂img [H*W*4] with ∂L/∂alpha in channel 3 (rgb 0; all 0 with [`DepthSpace::Raw`]), for
+//! The gradient is returned with respect to the rasterizer's outputs: ∂L/∂depth `[H*W]` and
+//! ∂L/∂img `[H*W*4]` with ∂L/∂alpha in channel 3 (rgb 0; all 0 with [`DepthSpace::Raw`]), for
 //! the caller to add to the photometric gradients. Deterministic: fixed-order reductions, no
 //! atomics. Where PCC is undefined (fewer than two valid pixels, or either map constant over
 //! them) the loss and gradient are 0. Which pixels are valid is not differentiated.
@@ -81,11 +81,11 @@ const MONO_MIN: f32 = 1e-8;
 
 /// What one evaluation leaves on the GPU.
 pub struct DepthLossOutput {
-    /// [4] f32: loss, PCC, valid pixels, 0. Read it with [`read_depth_loss`].
+    /// `[4]` f32: loss, PCC, valid pixels, 0. Read it with [`read_depth_loss`].
     pub loss: Buffer,
-    /// [H*W] ∂L/∂depth (the rasterizer's alpha-weighted depth).
+    /// `[H*W]` ∂L/∂depth (the rasterizer's alpha-weighted depth).
     pub grad_depth: Buffer,
-    /// [H*W*4] ∂L/∂img: ∂L/∂alpha in channel 3, 0 in rgb.
+    /// `[H*W*4]` ∂L/∂img: ∂L/∂alpha in channel 3, 0 in rgb.
     pub grad_img: Buffer,
     pub width: u32,
     pub height: u32,
@@ -150,8 +150,8 @@ impl DepthLoss {
         }
     }
 
-    /// Records the loss of the rendered `depth` ([H*W], Σwz) and `img` ([H*W*4], alpha in
-    /// channel 3) against `mono` ([H*W]), over the pixels where `mask` ([H*W], optional) is
+    /// Records the loss of the rendered `depth` (`[H*W]`, Σwz) and `img` (`[H*W*4]`, alpha in
+    /// channel 3) against `mono` (`[H*W]`), over the pixels where `mask` (`[H*W]`, optional) is
     /// > 0.5, into `out` (sized by [`DepthLossOutput::new`]).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_backward_into(
@@ -295,8 +295,8 @@ fn params(w: u32, h: u32, groups: u32, masked: bool, cfg: &DepthLossConfig) -> P
     }
 }
 
-/// CPU f64 reference: (loss, PCC, valid pixels) and the gradients ∂L/∂depth [H*W] and
-/// ∂L/∂alpha [H*W] (the latter 0 for [`DepthSpace::Raw`]). `img` is [H*W*4].
+/// The result of [`depth_loss_f64`]: loss, PCC, valid pixels and the gradients ∂L/∂depth `[H*W]` and
+/// ∂L/∂alpha `[H*W]` (the latter 0 for [`DepthSpace::Raw`]). `img` is `[H*W*4]`.
 pub struct DepthLossF64 {
     pub loss: f64,
     pub pcc: f64,

@@ -37,9 +37,9 @@ struct Params {
 
 /// A depth map warped into a target view.
 pub struct WarpedDepth {
-    /// [H*W] depth along the target camera's z (0 where invalid).
+    /// `[H*W]` depth along the target camera's z (0 where invalid).
     pub depth: Buffer,
-    /// [H*W] 1 where some source pixel landed, else 0.
+    /// `[H*W]` 1 where some source pixel landed, else 0.
     pub mask: Buffer,
     pub width: u32,
     pub height: u32,
@@ -66,7 +66,7 @@ impl DepthWarp {
         }
     }
 
-    /// The normalised depth Σwz / alpha of a render ([H*W] `depth`, [H*W*4] `img`), 0 (no
+    /// The normalised depth Σwz / alpha of a render (`[H*W]` `depth`, `[H*W*4]` `img`), 0 (no
     /// depth) where alpha ≤ `alpha_min`: the input [`Self::warp`] expects.
     #[allow(clippy::too_many_arguments)]
     pub fn normalised_depth(
@@ -105,7 +105,7 @@ impl DepthWarp {
         Ok(out)
     }
 
-    /// Warps `depth` ([H*W] of `src`, ≤ 0 = no depth) into `dst` (paper Eq. 12).
+    /// Warps `depth` (`[H*W]` of `src`, ≤ 0 = no depth) into `dst` (paper Eq. 12).
     pub fn warp(
         &self,
         gpu: &Gpu,
