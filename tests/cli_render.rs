@@ -45,9 +45,9 @@ fn render_command_reproduces_gsplat_images() {
         // 8-bit quantisation of the reference image: at most half a step off (plus rounding slack)
         let mut worst = 0.0f32;
         for (p, px) in rgb.chunks_exact(3).enumerate() {
-            for c in 0..3 {
+            for (c, &got) in px.iter().enumerate() {
                 let want = case.out_img[4 * p + c].clamp(0.0, 1.0) * 255.0;
-                worst = worst.max((px[c] as f32 - want).abs());
+                worst = worst.max((got as f32 - want).abs());
             }
         }
         assert!(

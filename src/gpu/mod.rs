@@ -150,7 +150,7 @@ impl Gpu {
             subgroups: required_features.contains(wgpu::Features::SUBGROUP),
             f16: required_features.contains(wgpu::Features::SHADER_F16),
             max_buffer_size: l.max_buffer_size,
-            max_storage_binding: l.max_storage_buffer_binding_size as u64,
+            max_storage_binding: l.max_storage_buffer_binding_size,
             max_storage_buffers_per_stage: l.max_storage_buffers_per_shader_stage,
             max_workgroup_storage: l.max_compute_workgroup_storage_size,
             max_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,

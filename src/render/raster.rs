@@ -237,7 +237,7 @@ impl Rasterizer {
     /// storage binding; tests use small chunks to check it.
     pub fn with_chunk_size(gpu: &Gpu, gaussians: u32) -> Rasterizer {
         assert!(
-            gaussians > 0 && gaussians % 256 == 0,
+            gaussians > 0 && gaussians.is_multiple_of(256),
             "chunk size must be a positive multiple of 256"
         );
         Rasterizer {

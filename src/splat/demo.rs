@@ -26,22 +26,22 @@ pub fn demo_camera(width: u32, height: u32) -> Camera {
     }
 }
 
-fn push(
-    s: &mut Splats,
+/// One Gaussian in natural units (scales, opacity and colour before log/logit/SH).
+struct Blob {
     mean: [f32; 3],
     scale: [f32; 3],
     quat: [f32; 4],
     opacity: f32,
     rgb: [f32; 3],
-    rng: &mut Rng,
-    sh_noise: f32,
-) {
-    s.means.extend_from_slice(&mean);
-    s.log_scales.extend(scale.iter().map(|v| v.ln()));
-    s.quats.extend_from_slice(&quat);
-    s.opacities.push((opacity / (1.0 - opacity)).ln());
+}
+
+fn push(s: &mut Splats, b: Blob, rng: &mut Rng, sh_noise: f32) {
+    s.means.extend_from_slice(&b.mean);
+    s.log_scales.extend(b.scale.iter().map(|v| v.ln()));
+    s.quats.extend_from_slice(&b.quat);
+    s.opacities.push((b.opacity / (1.0 - b.opacity)).ln());
     let k = sh_coeffs(s.sh_degree);
-    s.sh.extend(rgb.iter().map(|c| (c - 0.5) / SH_C0));
+    s.sh.extend(b.rgb.iter().map(|c| (c - 0.5) / SH_C0));
     for _ in 3..3 * k {
         s.sh.push(sh_noise * rng.normal());
     }
@@ -72,16 +72,15 @@ pub fn random_scene(seed: u64, n: usize, width: u32, height: u32) -> (Splats, Ca
         ];
         let q = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
         let rgb = [rng.uniform(), rng.uniform(), rng.uniform()];
-        push(
-            &mut s,
+        let opacity = rng.range(0.05, 0.95);
+        let blob = Blob {
             mean,
             scale,
-            q,
-            rng.range(0.05, 0.95),
+            quat: q,
+            opacity,
             rgb,
-            &mut rng,
-            0.1,
-        );
+        };
+        push(&mut s, blob, &mut rng, 0.1);
     }
     (s, cam)
 }
@@ -99,16 +98,15 @@ pub fn demo_scene() -> Splats {
         for ix in -12..=12 {
             let t = ((ix + iy) as f32 * 0.35).sin() * 0.5 + 0.5;
             let rgb = [0.2 + 0.6 * t, 0.25, 0.8 - 0.5 * t];
-            push(
-                &mut s,
-                [ix as f32 * 0.3, iy as f32 * 0.3, 6.0],
-                [0.2, 0.2, 0.01],
-                id,
-                0.9,
+            let mean = [ix as f32 * 0.3, iy as f32 * 0.3, 6.0];
+            let blob = Blob {
+                mean,
+                scale: [0.2, 0.2, 0.01],
+                quat: id,
+                opacity: 0.9,
                 rgb,
-                &mut rng,
-                0.0,
-            );
+            };
+            push(&mut s, blob, &mut rng, 0.0);
         }
     }
     // three ellipsoids
@@ -125,7 +123,14 @@ pub fn demo_scene() -> Splats {
                 c[2] + 0.3 * rng.normal(),
             ];
             let q = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
-            push(&mut s, m, [0.06, 0.04, 0.03], q, 0.7, rgb, &mut rng, 0.05);
+            let blob = Blob {
+                mean: m,
+                scale: [0.06, 0.04, 0.03],
+                quat: q,
+                opacity: 0.7,
+                rgb,
+            };
+            push(&mut s, blob, &mut rng, 0.05);
         }
     }
     s
