@@ -13,6 +13,7 @@
 //! Evaluation (CPU, f64): [`psnr`] and [`ssim_skimage`] (scikit-image's definition, which
 //! differs from the training one at the borders: reflect padding and a 5-pixel crop).
 
+pub mod depth;
 pub mod ssim;
 
 pub use ssim::{psnr, ssim_3dgs, ssim_skimage};
@@ -40,6 +41,7 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
     vec![
         (SHADER, specialised(1)),
         ("loss/ssim_run16", specialised(CPU_RUN)),
+        depth::shader_source(),
     ]
 }
 
