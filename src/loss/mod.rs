@@ -48,16 +48,25 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
 /// The SSIM source with `run` outputs per invocation (a power of two dividing the tile).
 fn specialised(run: u32) -> String {
     assert!(
-        run.is_power_of_two() && TILE % run == 0,
+        run.is_power_of_two() && TILE.is_multiple_of(run),
         "SSIM run length {run} must be a power of two dividing {TILE}"
     );
     let runs = TILE / run;
     let mut src = SSIM_WGSL.to_string();
     for (from, to) in [
         ("const L: u32 = 1u;", format!("const L: u32 = {run}u;")),
-        ("const RUNS: u32 = 16u;", format!("const RUNS: u32 = {runs}u;")),
-        ("const ACTIVE: u32 = 256u;", format!("const ACTIVE: u32 = {}u;", TILE * runs)),
-        ("const WG: u32 = 256u;", format!("const WG: u32 = {}u;", (TILE * runs).max(32))),
+        (
+            "const RUNS: u32 = 16u;",
+            format!("const RUNS: u32 = {runs}u;"),
+        ),
+        (
+            "const ACTIVE: u32 = 256u;",
+            format!("const ACTIVE: u32 = {}u;", TILE * runs),
+        ),
+        (
+            "const WG: u32 = 256u;",
+            format!("const WG: u32 = {}u;", (TILE * runs).max(32)),
+        ),
     ] {
         assert!(src.contains(from), "ssim.wgsl: {from} not found");
         src = src.replacen(from, &to, 1);
@@ -136,7 +145,11 @@ struct Scratch {
 
 impl PhotometricLoss {
     pub fn new(gpu: &Gpu) -> PhotometricLoss {
-        let run = if gpu.info.device_type == "Cpu" { CPU_RUN } else { 1 };
+        let run = if gpu.info.device_type == "Cpu" {
+            CPU_RUN
+        } else {
+            1
+        };
         PhotometricLoss::with_run(gpu, run)
     }
 
@@ -316,10 +329,19 @@ mod tests {
             for r in [2, 4, 8, 16] {
                 let (l, g) = run(r);
                 for (a, b) in [(l.loss, l1.loss), (l.l1, l1.l1), (l.ssim, l1.ssim)] {
-                    assert!((a - b).abs() <= 1e-6 * b.abs(), "{w}x{h} run {r}: {a} vs {b}");
+                    assert!(
+                        (a - b).abs() <= 1e-6 * b.abs(),
+                        "{w}x{h} run {r}: {a} vs {b}"
+                    );
                 }
-                let worst = g.iter().zip(&g1).fold(0f32, |a, (x, y)| a.max((x - y).abs()));
-                assert!(worst <= 1e-6 * scale, "{w}x{h} run {r}: gradient off by {worst}");
+                let worst = g
+                    .iter()
+                    .zip(&g1)
+                    .fold(0f32, |a, (x, y)| a.max((x - y).abs()));
+                assert!(
+                    worst <= 1e-6 * scale,
+                    "{w}x{h} run {r}: gradient off by {worst}"
+                );
             }
         }
     }

@@ -118,9 +118,20 @@ struct AdamParams {
 /// The kernel source with the group's DC/rest pattern as constants.
 fn specialised(period: u32, dc_len: u32) -> String {
     let src = ADAM
-        .replacen("const PERIOD: u32 = 1u;", &format!("const PERIOD: u32 = {period}u;"), 1)
-        .replacen("const DC_LEN: u32 = 1u;", &format!("const DC_LEN: u32 = {dc_len}u;"), 1);
-    debug_assert!(period == 1 || src != ADAM, "adam.wgsl: PERIOD/DC_LEN lines not found");
+        .replacen(
+            "const PERIOD: u32 = 1u;",
+            &format!("const PERIOD: u32 = {period}u;"),
+            1,
+        )
+        .replacen(
+            "const DC_LEN: u32 = 1u;",
+            &format!("const DC_LEN: u32 = {dc_len}u;"),
+            1,
+        );
+    debug_assert!(
+        period == 1 || src != ADAM,
+        "adam.wgsl: PERIOD/DC_LEN lines not found"
+    );
     src
 }
 
@@ -390,6 +401,16 @@ mod tests {
         }
     }
 
+    /// (initial parameters, gradients, GPU parameters, GPU m, GPU v, learning rate per element)
+    type Case<'a> = (
+        &'a [f32],
+        &'a [f32],
+        &'a [f32],
+        &'a [f32],
+        &'a [f32],
+        Box<dyn Fn(usize) -> f32>,
+    );
+
     /// Group lengths that are not multiples of 4 (the scalar tail after the vec4 dispatch),
     /// with and without chunking, against the kernel's arithmetic in f32 on the CPU.
     #[test]
@@ -402,7 +423,12 @@ mod tests {
             log_scales: 5e-3,
             quats: 1e-3,
         };
-        for (n, deg, small) in [(7, 2, false), (1, 0, false), (2001, 2, true), (333, 3, true)] {
+        for (n, deg, small) in [
+            (7, 2, false),
+            (1, 0, false),
+            (2001, 2, true),
+            (333, 3, true),
+        ] {
             let mut gpu = Gpu::new(None).expect("a wgpu adapter");
             if small {
                 gpu.info.max_storage_binding = 1 << 16;
@@ -432,12 +458,47 @@ mod tests {
             let state = adam.download(&gpu);
 
             let k3 = 3 * sh_coeffs(deg);
-            let groups: [(&[f32], &[f32], &[f32], &[f32], &[f32], Box<dyn Fn(usize) -> f32>); 5] = [
-                (&s.means, &g.means, &got.means, &state.m.means, &state.v.means, Box::new(|_| LR.means)),
-                (&s.log_scales, &g.log_scales, &got.log_scales, &state.m.log_scales, &state.v.log_scales, Box::new(|_| LR.log_scales)),
-                (&s.quats, &g.quats, &got.quats, &state.m.quats, &state.v.quats, Box::new(|_| LR.quats)),
-                (&s.opacities, &g.opacities, &got.opacities, &state.m.opacities, &state.v.opacities, Box::new(|_| LR.opacities)),
-                (&s.sh, &g.sh, &got.sh, &state.m.sh, &state.v.sh, Box::new(move |i| if i % k3 < 3 { LR.sh_dc } else { LR.sh_rest })),
+            let groups: [Case; 5] = [
+                (
+                    &s.means,
+                    &g.means,
+                    &got.means,
+                    &state.m.means,
+                    &state.v.means,
+                    Box::new(|_| LR.means),
+                ),
+                (
+                    &s.log_scales,
+                    &g.log_scales,
+                    &got.log_scales,
+                    &state.m.log_scales,
+                    &state.v.log_scales,
+                    Box::new(|_| LR.log_scales),
+                ),
+                (
+                    &s.quats,
+                    &g.quats,
+                    &got.quats,
+                    &state.m.quats,
+                    &state.v.quats,
+                    Box::new(|_| LR.quats),
+                ),
+                (
+                    &s.opacities,
+                    &g.opacities,
+                    &got.opacities,
+                    &state.m.opacities,
+                    &state.v.opacities,
+                    Box::new(|_| LR.opacities),
+                ),
+                (
+                    &s.sh,
+                    &g.sh,
+                    &got.sh,
+                    &state.m.sh,
+                    &state.v.sh,
+                    Box::new(move |i| if i % k3 < 3 { LR.sh_dc } else { LR.sh_rest }),
+                ),
             ];
             for (gi, (p0, gr, p_gpu, m_gpu, v_gpu, lr)) in groups.iter().enumerate() {
                 for i in 0..p0.len() {
