@@ -309,32 +309,9 @@ fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// Rotation matrix of the normalised quaternion (w, x, y, z).
-fn quat_to_rotmat(q: [f64; 4]) -> [[f64; 3]; 3] {
-    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
-    let [w, x, y, z] = q.map(|v| v / n);
-    [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - w * z),
-            2.0 * (x * z + w * y),
-        ],
-        [
-            2.0 * (x * y + w * z),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - w * x),
-        ],
-        [
-            2.0 * (x * z - w * y),
-            2.0 * (y * z + w * x),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ]
-}
-
 /// World-space covariance M·Mᵀ with M = R(q̂)·diag(exp(log_scale)).
 fn covariance_3d(log_scale: [f64; 3], quat: [f64; 4]) -> [[f64; 3]; 3] {
-    let r = quat_to_rotmat(quat);
+    let r = crate::splat::quat_to_rotmat(quat);
     let s = log_scale.map(f64::exp);
     let m: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] * s[j]));
     mat_mul(&m, &transpose(&m))

@@ -356,25 +356,7 @@ pub fn read_points3d(dir: &Path) -> Result<Option<ColmapPoints>> {
 
 /// Rotation matrix (row-major) of a unit quaternion (w, x, y, z).
 pub fn qvec_to_rotmat(q: [f64; 4]) -> [[f64; 3]; 3] {
-    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
-    let [w, x, y, z] = q.map(|v| v / n);
-    [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - w * z),
-            2.0 * (x * z + w * y),
-        ],
-        [
-            2.0 * (x * y + w * z),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - w * x),
-        ],
-        [
-            2.0 * (x * z - w * y),
-            2.0 * (y * z + w * x),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ]
+    crate::splat::quat_to_rotmat(q)
 }
 
 /// Writes cameras/images/points3D in COLMAP binary (for tests and fixtures).
