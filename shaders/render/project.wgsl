@@ -97,6 +97,34 @@ fn persp_jacobian(p: vec3<f32>) -> Persp {
     return out;
 }
 
+// Everything of the EWA projection of chunk-local Gaussian i that forward and backward share.
+struct Projected {
+    p: vec3<f32>,     // view-space mean
+    q: vec4<f32>,     // unnormalised quaternion
+    R: mat3x3<f32>,   // rotation of q/|q|
+    s: vec3<f32>,     // scales
+    M: mat3x3<f32>,   // R·diag(s)
+    V: mat3x3<f32>,   // 3D covariance M·Mᵀ
+    pj: Persp,
+    cov2d: vec3<f32>, // (a, b, c) of J·W·V·Wᵀ·Jᵀ plus the low-pass on the diagonal
+}
+
+fn project_gaussian(i: u32) -> Projected {
+    var o: Projected;
+    let W = world_rot();
+    o.p = W * load_mean(i) + world_trans();
+    o.q = load_quat(i);
+    o.R = quat_to_rot(o.q / length(o.q));
+    o.s = load_scale(i);
+    o.M = mat3x3<f32>(o.R[0] * o.s.x, o.R[1] * o.s.y, o.R[2] * o.s.z);
+    o.V = o.M * transpose(o.M);
+    o.pj = persp_jacobian(o.p);
+    let T = o.pj.J * W;
+    let cov = T * o.V * transpose(T);
+    o.cov2d = vec3<f32>(cov[0][0] + P.clip.z, cov[1][0], cov[1][1] + P.clip.z);
+    return o;
+}
+
 fn coeff(i: u32, k: u32) -> vec3<f32> {
     let base = (i * P.counts.w + k) * 3u;
     return vec3<f32>(sh[base], sh[base + 1u], sh[base + 2u]);
@@ -123,22 +151,13 @@ fn project_forward(
     proj[3u * g + 2u] = vec4<f32>(0.0);
 
     let mean = load_mean(i);
-    let W = world_rot();
-    let p = W * mean + world_trans();
+    let pg = project_gaussian(i);
+    let p = pg.p;
     if (!(p.z > P.clip.x && p.z < P.clip.y)) { return; }
-    let q = load_quat(i);
-    let qn = length(q);
-    if (!(qn > 0.0)) { return; }
-    let R = quat_to_rot(q / qn);
-    let s = load_scale(i);
-    let M = mat3x3<f32>(R[0] * s.x, R[1] * s.y, R[2] * s.z);
-    let V = M * transpose(M);
-    let pj = persp_jacobian(p);
-    let T = pj.J * W;
-    let cov = T * V * transpose(T);
-    let a = cov[0][0] + P.clip.z;
-    let b = cov[1][0];
-    let c = cov[1][1] + P.clip.z;
+    if (!(length(pg.q) > 0.0)) { return; }
+    let a = pg.cov2d.x;
+    let b = pg.cov2d.y;
+    let c = pg.cov2d.z;
     let det = a * c - b * b;
     if (!(det > 0.0)) { return; }
     let conic = vec3<f32>(c, -b, a) / det;
@@ -275,19 +294,16 @@ fn project_backward(
     stats[3u * g + 2u] = max(stats[3u * g + 2u], radius);
 
     let mean = load_mean(i);
+    let pg = project_gaussian(i);
     let W = world_rot();
-    let p = W * mean + world_trans();
-    let q = load_quat(i);
-    let R = quat_to_rot(q / length(q));
-    let s = load_scale(i);
-    let M = mat3x3<f32>(R[0] * s.x, R[1] * s.y, R[2] * s.z);
-    let V = M * transpose(M);
-    let pj = persp_jacobian(p);
+    let p = pg.p;
+    let q = pg.q;
+    let R = pg.R;
+    let s = pg.s;
+    let M = pg.M;
+    let V = pg.V;
+    let pj = pg.pj;
     let T = pj.J * W;
-    let cov = T * V * transpose(T);
-    let a = cov[0][0] + P.clip.z;
-    let b = cov[1][0];
-    let c = cov[1][1] + P.clip.z;
 
     // conic = Σ⁻¹: ∂L/∂Σ = −X G X with G the symmetric gradient of the conic
     let X = mat2x2<f32>(conic.x, conic.y, conic.y, conic.z);
