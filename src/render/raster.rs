@@ -210,6 +210,19 @@ pub struct Rasterizer {
     chunk: Option<u32>,
     ppt: Option<u32>,
     profile: Option<std::sync::Mutex<Profile>>,
+    /// Resolved on first use (after the constructors' overrides are set), not per frame.
+    pipelines: std::sync::OnceLock<Pipelines>,
+}
+
+/// The compute pipelines one rasterizer uses.
+struct Pipelines {
+    project_forward: wgpu::ComputePipeline,
+    project_backward: wgpu::ComputePipeline,
+    gather: wgpu::ComputePipeline,
+    emit: wgpu::ComputePipeline,
+    tile_ranges: wgpu::ComputePipeline,
+    rasterize_forward: wgpu::ComputePipeline,
+    rasterize_backward: wgpu::ComputePipeline,
 }
 
 /// Wall time per pass, measured by submitting and waiting after each one (profiling only:
@@ -229,6 +242,7 @@ impl Rasterizer {
             chunk: None,
             ppt: None,
             profile: None,
+            pipelines: std::sync::OnceLock::new(),
         }
     }
 
@@ -276,17 +290,40 @@ impl Rasterizer {
         }
     }
 
-    /// The subgroup kernels, specialised to this rasterizer's pixels per thread (by text:
-    /// naga 30's SPIR-V writer trips over `override` expressions in these kernels).
-    fn subgroup_pipeline(&self, gpu: &Gpu, entry: &str) -> wgpu::ComputePipeline {
-        let ppt = self.pixels_per_thread(gpu);
-        let src =
-            RASTERIZE_SG.replace("const PPT: u32 = 1u;", &format!("const PPT: u32 = {ppt}u;"));
-        gpu.pipeline(
-            &format!("render/rasterize_subgroup_ppt{ppt}"),
-            &format!("{COMMON}\n{RASTERIZE}\n{src}"),
-            entry,
-        )
+    fn pipelines(&self, gpu: &Gpu) -> &Pipelines {
+        self.pipelines.get_or_init(|| {
+            let project = format!("{COMMON}\n{PROJECT}");
+            let bin = format!("{COMMON}\n{BIN}");
+            let (raster_name, raster_src, fwd, bwd) = if self.subgroups(gpu) {
+                // specialised by text: naga 30's SPIR-V writer trips over `override`
+                // expressions in these kernels
+                let ppt = self.pixels_per_thread(gpu);
+                let sg = RASTERIZE_SG
+                    .replace("const PPT: u32 = 1u;", &format!("const PPT: u32 = {ppt}u;"));
+                (
+                    format!("render/rasterize_subgroup_ppt{ppt}"),
+                    format!("{COMMON}\n{RASTERIZE}\n{sg}"),
+                    "rasterize_forward_subgroup",
+                    "rasterize_backward_subgroup",
+                )
+            } else {
+                (
+                    "render/rasterize".to_string(),
+                    format!("{COMMON}\n{RASTERIZE}"),
+                    "rasterize_forward",
+                    "rasterize_backward",
+                )
+            };
+            Pipelines {
+                project_forward: gpu.pipeline("render/project", &project, "project_forward"),
+                project_backward: gpu.pipeline("render/project", &project, "project_backward"),
+                gather: gpu.pipeline("render/bin", &bin, "gather_counts"),
+                emit: gpu.pipeline("render/bin", &bin, "emit_intersections"),
+                tile_ranges: gpu.pipeline("render/bin", &bin, "tile_ranges"),
+                rasterize_forward: gpu.pipeline(&raster_name, &raster_src, fwd),
+                rasterize_backward: gpu.pipeline(&raster_name, &raster_src, bwd),
+            }
+        })
     }
 
     /// Intersections per part of the per-intersection gradients (four parts, one binding each).
@@ -424,24 +461,9 @@ impl Rasterizer {
         let rank = gpu.buffer("rank", 4 * n);
         let offsets = gpu.buffer("offsets", 4 * (n + 1));
 
-        let project = gpu.pipeline(
-            "render/project",
-            &format!("{COMMON}\n{PROJECT}"),
-            "project_forward",
-        );
-        let bin_src = format!("{COMMON}\n{BIN}");
-        let gather = gpu.pipeline("render/bin", &bin_src, "gather_counts");
-        let emit = gpu.pipeline("render/bin", &bin_src, "emit_intersections");
-        let ranges_p = gpu.pipeline("render/bin", &bin_src, "tile_ranges");
-        let raster = if self.subgroups(gpu) {
-            self.subgroup_pipeline(gpu, "rasterize_forward_subgroup")
-        } else {
-            gpu.pipeline(
-                "render/rasterize",
-                &format!("{COMMON}\n{RASTERIZE}"),
-                "rasterize_forward",
-            )
-        };
+        let pl = self.pipelines(gpu);
+        let (project, gather, emit) = (&pl.project_forward, &pl.gather, &pl.emit);
+        let (ranges_p, raster) = (&pl.tile_ranges, &pl.rasterize_forward);
 
         let mut enc = gpu.device.create_command_encoder(&Default::default());
         self.mark(gpu, &mut enc, "start");
@@ -451,7 +473,7 @@ impl Rasterizer {
             dispatch(
                 gpu,
                 &mut enc,
-                &project,
+                project,
                 &[
                     (0, pb.as_entire_binding()),
                     (1, slice(&splats.means, 12 * o, 12 * c)),
@@ -475,7 +497,7 @@ impl Rasterizer {
         dispatch(
             gpu,
             &mut enc,
-            &gather,
+            gather,
             &[
                 (0, global.as_entire_binding()),
                 (1, tiles_hit.as_entire_binding()),
@@ -517,7 +539,7 @@ impl Rasterizer {
             dispatch(
                 gpu,
                 &mut enc,
-                &emit,
+                emit,
                 &[
                     (0, global.as_entire_binding()),
                     (1, tiles_hit.as_entire_binding()),
@@ -538,7 +560,7 @@ impl Rasterizer {
             dispatch(
                 gpu,
                 &mut enc,
-                &ranges_p,
+                ranges_p,
                 &[
                     (0, global.as_entire_binding()),
                     (10, isect_keys.as_entire_binding()),
@@ -551,7 +573,7 @@ impl Rasterizer {
         dispatch(
             gpu,
             &mut enc,
-            &raster,
+            raster,
             &[
                 (0, global.as_entire_binding()),
                 (1, proj.as_entire_binding()),
@@ -612,27 +634,15 @@ impl Rasterizer {
                 )
             })
             .collect();
-        let raster = if self.subgroups(gpu) {
-            self.subgroup_pipeline(gpu, "rasterize_backward_subgroup")
-        } else {
-            gpu.pipeline(
-                "render/rasterize",
-                &format!("{COMMON}\n{RASTERIZE}"),
-                "rasterize_backward",
-            )
-        };
-        let project = gpu.pipeline(
-            "render/project",
-            &format!("{COMMON}\n{PROJECT}"),
-            "project_backward",
-        );
+        let pl = self.pipelines(gpu);
+        let (raster, project) = (&pl.rasterize_backward, &pl.project_backward);
         let mut enc = gpu.device.create_command_encoder(&Default::default());
         self.mark(gpu, &mut enc, "start");
         if m > 0 {
             dispatch(
                 gpu,
                 &mut enc,
-                &raster,
+                raster,
                 &[
                     (0, frame.global.as_entire_binding()),
                     (1, frame.proj.as_entire_binding()),
@@ -658,7 +668,7 @@ impl Rasterizer {
             dispatch(
                 gpu,
                 &mut enc,
-                &project,
+                project,
                 &[
                     (0, pb.as_entire_binding()),
                     (1, slice(&splats.means, 12 * o, 12 * c)),
