@@ -185,3 +185,36 @@ fn hub_cache_layout_resolves() {
     assert!(format!("{err}").contains("never downloads"), "{err}");
     std::fs::remove_dir_all(&cache).ok();
 }
+
+/// f16 weight storage (`Weights::with_f16`): matrices are uploaded as f16 where the adapter
+/// has SHADER_F16, norms and biases stay f32, and the output stays within f16 rounding.
+#[test]
+fn dino_with_f16_weights_stays_close() {
+    let ctx = ctx();
+    let dir = ModelDir::resolve(fixture("dino").to_str().unwrap()).unwrap();
+    let config =
+        gsd::nets::hub::read_config(&dir.config_path(), gsd::nets::ViTConfig::from_json).unwrap();
+    let model = ViTModel::new(&ctx, &config, &dir.weights().unwrap().with_f16(true)).unwrap();
+    let want = if ctx.f16_weights() {
+        gsd::nn::DType::F16
+    } else {
+        eprintln!("adapter without SHADER_F16: f16 weights fall back to f32");
+        gsd::nn::DType::F32
+    };
+    assert_eq!(model.layers[0].fc1.weight.dtype(), want);
+    assert_eq!(model.layernorm.weight.dtype(), gsd::nn::DType::F32);
+    let io = Io::load("dino/io_32x32.safetensors");
+    let x = io.upload(&ctx, "input").with_grad();
+    let out = model.forward(&ctx, &x).unwrap();
+    let e = compare(&ctx, "dino f16 output", &out, io.host("output"));
+    assert!(e <= 3e-3, "f16 weights: output rel err {e:.2e}");
+    let proj = io.upload(&ctx, "proj");
+    let grads = ctx.backward_with(&[(&out, &proj)]).unwrap();
+    let e_g = compare(
+        &ctx,
+        "dino f16 grad_input",
+        grads.get(&x).unwrap(),
+        io.host("grad_input"),
+    );
+    assert!(e_g <= 1e-2, "f16 weights: input gradient rel err {e_g:.2e}");
+}

@@ -603,6 +603,48 @@ fn conv2d_variants() {
     }
 }
 
+/// Convs over the im2col budget run per sample and in bands of output rows; the result and
+/// the gradients must not change (budgets of one row up to several).
+#[test]
+fn conv2d_in_bands_matches_one_pass() {
+    let cases = [
+        // (n, c, h, w, oc, k, stride, pad, dil, groups)
+        (2, 4, 11, 7, 6, (3, 3), (2, 1), (2, 1), (1, 1), 2),
+        (1, 3, 13, 6, 4, (3, 2), (1, 1), (1, 0), (2, 1), 1),
+        (2, 2, 9, 9, 3, (1, 1), (1, 1), (0, 0), (1, 1), 1),
+    ];
+    for budget in [1u64, 3 * 4 * 9 * 7 * 2] {
+        let ctx = Ctx::with_options(
+            gpu(),
+            CtxOptions {
+                conv_col_bytes: Some(budget),
+                ..Default::default()
+            },
+        );
+        for (n, c, h, w, oc, k, stride, padding, dilation, groups) in cases {
+            let p = Conv2d {
+                stride,
+                padding,
+                dilation,
+                groups,
+            };
+            check(
+                &format!(
+                    "conv2d in bands, budget {budget} B, {:?}",
+                    (n, c, h, w, oc, k, stride, padding, dilation, groups)
+                ),
+                &ctx,
+                &[&[n, c, h, w], &[oc, c / groups, k.0, k.1], &[oc]],
+                (-1.0, 1.0),
+                &move |cx, x| cx.conv2d(&x[0], &x[1], Some(&x[2]), p),
+                &move |x| conv2d(&x[0], &x[1], Some(&x[2]), stride, padding, dilation, groups),
+                FWD,
+                BWD,
+            );
+        }
+    }
+}
+
 #[test]
 fn conv2d_shape_errors() {
     let ctx = ctx();

@@ -20,6 +20,10 @@ pub struct HostTensor {
 pub struct Weights {
     pub tensors: BTreeMap<String, HostTensor>,
     pub source: String,
+    /// Upload matrices and kernels (rank ≥ 2) as f16 where the adapter can: half the device
+    /// memory (the 1.5B-parameter SVD UNet needs it), ~1e-3 relative error. Norm parameters
+    /// and biases stay f32. Off by default: the parity tests compare f32 weights.
+    pub f16: bool,
 }
 
 impl Weights {
@@ -27,7 +31,14 @@ impl Weights {
         Weights {
             tensors: BTreeMap::new(),
             source: source.to_string(),
+            f16: false,
         }
+    }
+
+    /// These weights, uploaded as f16 by every model constructor when `on` ([`Weights::f16`]).
+    pub fn with_f16(mut self, on: bool) -> Weights {
+        self.f16 = on;
+        self
     }
 
     /// Every tensor of a safetensors file.
@@ -120,20 +131,20 @@ pub struct Loader<'a> {
 }
 
 impl<'a> Loader<'a> {
-    /// Weights stay f32 (parity with the references); see [`Loader::f16`].
+    /// f16 storage as [`Weights::f16`] asks (default f32); see [`Loader::f16`].
     pub fn new(ctx: &'a Ctx, weights: &'a Weights) -> Loader<'a> {
         Loader {
             ctx,
             weights,
-            f16: false,
+            f16: weights.f16,
             used: RefCell::default(),
             missing: RefCell::default(),
             misshaped: RefCell::default(),
         }
     }
 
-    /// Store weights as f16 where the adapter can ([`Ctx::weight`]): half the memory and
-    /// bandwidth, ~1e-3 relative error.
+    /// Store rank ≥ 2 weights as f16 where the adapter can ([`Ctx::weight`]): half the memory
+    /// and bandwidth, ~1e-3 relative error.
     pub fn f16(mut self, on: bool) -> Self {
         self.f16 = on;
         self
@@ -177,7 +188,7 @@ impl<'a> Loader<'a> {
     /// Uploads `key`; a zero placeholder stands in when it is missing or mis-shaped.
     pub fn tensor(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
         match self.host(key, shape) {
-            Some(t) if self.f16 => self.ctx.weight(&t.data, shape),
+            Some(t) if self.f16 && shape.len() >= 2 => self.ctx.weight(&t.data, shape),
             Some(t) => self.ctx.from_slice(&t.data, shape),
             None => self.ctx.zeros(shape),
         }

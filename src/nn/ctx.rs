@@ -30,6 +30,9 @@ pub struct CtxOptions {
     /// Use the CPU-adapter kernels (subgroup-shuffle GEMM and attention) where the adapter
     /// qualifies; off runs the kernels GPUs get (for tests).
     pub cpu_kernels: bool,
+    /// Largest im2col buffer of one conv2d, in bytes; a larger conv runs in bands of output
+    /// rows (and per sample). `None`: the adapter's storage-binding limit, at most 256 MiB.
+    pub conv_col_bytes: Option<u64>,
 }
 
 impl Default for CtxOptions {
@@ -38,6 +41,7 @@ impl Default for CtxOptions {
             f16: true,
             gemm_tile: None,
             cpu_kernels: true,
+            conv_col_bytes: None,
         }
     }
 }
@@ -54,6 +58,7 @@ pub struct Ctx {
     f16: bool,
     pub(crate) gemm_tile: Option<super::GemmTile>,
     cpu_kernels: bool,
+    pub(crate) conv_col_bytes: u64,
     dispatches: Cell<u64>,
     /// Bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
@@ -92,6 +97,11 @@ impl Ctx {
             f16,
             gemm_tile: opts.gemm_tile,
             cpu_kernels: opts.cpu_kernels,
+            conv_col_bytes: opts.conv_col_bytes.unwrap_or_else(|| {
+                (256u64 << 20)
+                    .min(gpu.info.max_storage_binding)
+                    .min(gpu.info.max_buffer_size)
+            }),
             dispatches: Cell::new(0),
             dummy: gpu.buffer("nn dummy", 16),
             gpu,

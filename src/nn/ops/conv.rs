@@ -286,6 +286,75 @@ impl Ctx {
                 b.shape()
             );
         }
+        let col_bytes = (n * c * kh * kw * oh * ow * 4) as u64;
+        if col_bytes > self.conv_col_bytes {
+            return self.conv2d_chunked(x, weight, bias, p, (oh, ow));
+        }
+        self.conv2d_gemm(x, weight, bias, p, (oh, ow))
+    }
+
+    /// A conv whose im2col buffer would exceed [`CtxOptions::conv_col_bytes`]
+    /// (e.g. LPIPS-VGG or the DPT head at photo size): per sample, then in bands of output
+    /// rows. Bands read an explicitly padded input, since a band needs padding on one side only.
+    ///
+    /// [`CtxOptions::conv_col_bytes`]: crate::nn::CtxOptions::conv_col_bytes
+    fn conv2d_chunked(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        p: Conv2d,
+        (oh, ow): (usize, usize),
+    ) -> Result<Tensor> {
+        let n = x.shape()[0];
+        if n > 1 {
+            let ys = (0..n)
+                .map(|i| self.conv2d(&self.narrow(x, 0, i, 1)?, weight, bias, p))
+                .collect::<Result<Vec<_>>>()?;
+            return self.concat(&ys.iter().collect::<Vec<_>>(), 0);
+        }
+        let (c, kh, kw) = (x.shape()[1], weight.shape()[2], weight.shape()[3]);
+        let row_bytes = (c * kh * kw * ow * 4) as u64;
+        // a single output row over budget still runs (im2col checks the binding limit)
+        let band = ((self.conv_col_bytes / row_bytes) as usize).clamp(1, oh);
+        let pad_y = p.padding.0;
+        let xp = if pad_y > 0 {
+            self.pad(x, &[(0, 0), (0, 0), (pad_y, pad_y), (0, 0)])?
+        } else {
+            x.clone()
+        };
+        let span = p.dilation.0 * (kh - 1) + 1;
+        let pb = Conv2d {
+            padding: (0, p.padding.1),
+            ..p
+        };
+        let mut ys = Vec::with_capacity(oh.div_ceil(band));
+        for y0 in (0..oh).step_by(band) {
+            let rows = band.min(oh - y0);
+            let xb = self.narrow(&xp, 2, y0 * p.stride.0, (rows - 1) * p.stride.0 + span)?;
+            ys.push(self.conv2d_gemm(&xb, weight, bias, pb, (rows, ow))?);
+        }
+        self.concat(&ys.iter().collect::<Vec<_>>(), 2)
+    }
+
+    /// conv2d as one im2col + GEMM (arguments already checked).
+    fn conv2d_gemm(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        p: Conv2d,
+        (oh, ow): (usize, usize),
+    ) -> Result<Tensor> {
+        let (n, c) = (x.shape()[0], x.shape()[1]);
+        let (oc, cg, kh, kw) = (
+            weight.shape()[0],
+            weight.shape()[1],
+            weight.shape()[2],
+            weight.shape()[3],
+        );
+        let g = p.groups;
+        debug_assert_eq!(cg * g, c);
         let x = self.f32_of(x)?;
         let col = self.im2col(&x, (kh, kw), (oh, ow), p)?;
         let col = self.reshape(&col, &[n, g, cg * kh * kw, oh * ow])?;
