@@ -1,8 +1,9 @@
 //! nn kernel throughput: `cargo bench --bench nn`. One line per case:
 //! `nn gemm M×N×K A·Wᵀ|A·B w=F32|F16 ms=<median> gflops=<2MNK / median>`, then conv2d
-//! and fused attention. NN_BENCH_ONLY=1024,conv,sdpa picks cases.
+//! fused attention and whole networks. NN_BENCH_ONLY=1024,conv,sdpa,dino picks cases.
 //! GSD_NN_GEMM=BM,BN,BK,TM,TN picks the GEMM tile; NN_BENCH_RUNS the timed runs (default 7).
 
+use gsd::nets::{presets, ViTConfig, ViTModel, Weights};
 use gsd::nn::{Conv2d, Ctx, CtxOptions, GemmTile, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
@@ -120,6 +121,35 @@ fn attention(ctx: &Ctx, l: usize) {
     println!("nn sdpa fwd+bwd L={l} d={d} ms={:.1}", ms[ms.len() / 2]);
 }
 
+/// DINO ViT-S/16 (the real config, random weights) at 224²: forward, and forward plus the
+/// input gradient the semantic guidance needs.
+fn dino(ctx: &Ctx) {
+    let config = ViTConfig::from_json(presets::DINO_VITS16).unwrap();
+    let model = ViTModel::new(ctx, &config, &Weights::random(1)).unwrap();
+    let x = ctx
+        .from_slice(&values(3 * 224 * 224, 9), &[1, 3, 224, 224])
+        .unwrap();
+    let ms = time(ctx, &|| model.forward(ctx, &x).unwrap());
+    println!("nn dino vits16 224x224 forward ms={ms:.1}");
+    let x = x.with_grad();
+    let mut ms: Vec<f64> = (0..runs())
+        .map(|_| {
+            let t = Instant::now();
+            let y = model.forward(ctx, &x).unwrap();
+            let loss = ctx.mean_all(&y).unwrap();
+            let grads = ctx.backward(&loss).unwrap();
+            ctx.sync();
+            drop(grads);
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    println!(
+        "nn dino vits16 224x224 forward+input_grad ms={:.1}",
+        ms[ms.len() / 2]
+    );
+}
+
 fn main() {
     let gpu = Arc::new(gsd::gpu::Gpu::new(None).expect("a wgpu adapter"));
     eprintln!("adapter: {} (f16: {})", gpu.info.name, gpu.info.f16);
@@ -153,6 +183,9 @@ fn main() {
     }
     if only.is_empty() || only.contains("conv") {
         conv(&ctx, 64, 128);
+    }
+    if only.is_empty() || only.contains("dino") {
+        dino(&ctx);
     }
     if only.is_empty() || only.contains("sdpa") {
         for l in [1024, 4096] {

@@ -218,3 +218,30 @@ fn dino_with_f16_weights_stays_close() {
     );
     assert!(e_g <= 1e-2, "f16 weights: input gradient rel err {e_g:.2e}");
 }
+
+/// `Weights::random` builds a network of any config without files: every key the model
+/// asks for is drawn (nothing reported missing), deterministically per seed, and scaled so the
+/// output is neither vanishing nor exploding.
+#[test]
+fn random_weights_build_any_config() {
+    let ctx = ctx();
+    let dir = ModelDir::resolve(fixture("dino").to_str().unwrap()).unwrap();
+    let config =
+        gsd::nets::hub::read_config(&dir.config_path(), gsd::nets::ViTConfig::from_json).unwrap();
+    let x = Io::load("dino/io_32x32.safetensors").upload(&ctx, "input");
+    let run = |seed| {
+        let m = ViTModel::new(&ctx, &config, &Weights::random(seed)).unwrap();
+        ctx.to_vec(&m.forward(&ctx, &x).unwrap())
+    };
+    let (a, b, c) = (run(3), run(3), run(4));
+    assert_eq!(a, b, "same seed, same weights");
+    assert_ne!(a, c, "another seed, other weights");
+    let rms = (a.iter().map(|v| (v * v) as f64).sum::<f64>() / a.len() as f64).sqrt();
+    assert!(
+        a.iter().all(|v| v.is_finite()) && (0.1..10.0).contains(&rms),
+        "rms {rms}"
+    );
+    // the real ViT-S/16 config parses
+    let real = gsd::nets::ViTConfig::from_json(gsd::nets::presets::DINO_VITS16).unwrap();
+    assert_eq!((real.hidden_size, real.num_hidden_layers), (384, 12));
+}

@@ -116,12 +116,18 @@ impl SelfAttention {
             let y = ctx.reshape(&y, &[n, t, self.heads, hd])?;
             ctx.permute(&y, &[0, 2, 1, 3])
         };
-        let q = ctx.scale(&self.query.forward(ctx, x)?, (hd as f32).powf(-0.5))?;
-        let q = split(q)?;
+        let scale = (hd as f32).powf(-0.5);
+        let q = split(self.query.forward(ctx, x)?)?;
         let k = split(self.key.forward(ctx, x)?)?;
         let v = split(self.value.forward(ctx, x)?)?;
-        let p = ctx.softmax(&ctx.matmul_t(&q, &k, false, true)?)?;
-        let o = ctx.permute(&ctx.matmul(&p, &v)?, &[0, 2, 1, 3])?;
+        // the fused kernel: no T×T score matrix, and no GEMM on token counts like 197 that
+        // miss the aligned fast path; eager softmax only for head sizes it does not take
+        let o = if hd % 4 == 0 && hd <= 128 {
+            ctx.sdpa(&q, &k, &v, scale)?
+        } else {
+            ctx.attention(&q, &k, &v, scale)?
+        };
+        let o = ctx.permute(&o, &[0, 2, 1, 3])?;
         let o = ctx.reshape(&o, &[n, t, d])?;
         self.output.forward(ctx, &o)
     }

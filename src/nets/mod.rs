@@ -21,6 +21,7 @@ pub mod hub;
 pub mod layers;
 pub mod lpips;
 pub mod pos;
+pub mod presets;
 pub mod vit;
 pub mod weights;
 

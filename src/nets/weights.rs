@@ -3,6 +3,7 @@
 
 use crate::nn::{Ctx, Tensor};
 use anyhow::{bail, Context, Result};
+use std::borrow::Cow;
 use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
@@ -24,6 +25,9 @@ pub struct Weights {
     /// memory (the 1.5B-parameter SVD UNet needs it), ~1e-3 relative error. Norm parameters
     /// and biases stay f32. Off by default: the parity tests compare f32 weights.
     pub f16: bool,
+    /// Seeded random values stand in for every key a model asks for and these weights lack
+    /// ([`Weights::random`]): real-size networks for benchmarks, tiny ones without files.
+    pub random: Option<u64>,
 }
 
 impl Weights {
@@ -32,6 +36,17 @@ impl Weights {
             tensors: BTreeMap::new(),
             source: source.to_string(),
             f16: false,
+            random: None,
+        }
+    }
+
+    /// No stored tensors: every weight a model asks for is drawn from `seed` and its key
+    /// (uniform with variance 1/fan_in for matrices and kernels, so activations keep their
+    /// scale through deep stacks; 1-D `weight`s (norm scales) 1, other 1-D tensors 0.1·U).
+    pub fn random(seed: u64) -> Weights {
+        Weights {
+            random: Some(seed),
+            ..Weights::new(&format!("random weights (seed {seed})"))
         }
     }
 
@@ -162,9 +177,13 @@ impl<'a> Loader<'a> {
         }
     }
 
-    /// Host values of `key` if present with `shape`; problems are recorded, not returned.
-    pub fn host(&self, key: &str, shape: &[usize]) -> Option<&'a HostTensor> {
+    /// Host values of `key` if present with `shape` (or drawn, for [`Weights::random`]);
+    /// problems are recorded, not returned.
+    pub fn host(&self, key: &str, shape: &[usize]) -> Option<Cow<'a, HostTensor>> {
         let Some(t) = self.weights.get(key) else {
+            if let Some(seed) = self.weights.random {
+                return Some(Cow::Owned(random_tensor(seed, key, shape)));
+            }
             self.missing.borrow_mut().push(format!("{key} {shape:?}"));
             return None;
         };
@@ -175,7 +194,7 @@ impl<'a> Loader<'a> {
                 .push(format!("{key} (file {:?}, expected {shape:?})", t.shape));
             return None;
         }
-        Some(t)
+        Some(Cow::Borrowed(t))
     }
 
     /// Marks `key` as known but unused (it is not reported as unexpected).
@@ -261,7 +280,7 @@ impl<'a> Vb<'a> {
         self.loader.tensor(&self.key(name), shape)
     }
 
-    pub fn host(&self, name: &str, shape: &[usize]) -> Option<&'a HostTensor> {
+    pub fn host(&self, name: &str, shape: &[usize]) -> Option<Cow<'a, HostTensor>> {
         self.loader.host(&self.key(name), shape)
     }
 
@@ -299,5 +318,37 @@ impl Weights {
             .collect::<Result<Vec<_>>>()?;
         safetensors::tensor::serialize_to_file(views, metadata, path)
             .with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+/// The stand-in tensor of [`Weights::random`]: a splitmix64 stream seeded by `seed` and the
+/// key's FNV-1a hash, so a weight does not change when other keys are added.
+fn random_tensor(seed: u64, key: &str, shape: &[usize]) -> HostTensor {
+    let numel: usize = shape.iter().product();
+    let mut state = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    }) ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    let mut uniform = move || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        2.0 * ((z >> 40) as f32 / 16_777_216.0) - 1.0
+    };
+    let data = match shape {
+        [_] if key.ends_with("weight") => vec![1.0; numel],
+        [_] => (0..numel).map(|_| 0.1 * uniform()).collect(),
+        _ => {
+            let fan_in: usize = shape[1..].iter().product();
+            // U(-b, b) has variance b²/3
+            let bound = (3.0 / fan_in.max(1) as f32).sqrt();
+            (0..numel).map(|_| bound * uniform()).collect()
+        }
+    };
+    HostTensor {
+        shape: shape.to_vec(),
+        data,
+        dtype: "random".into(),
     }
 }
