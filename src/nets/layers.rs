@@ -2,7 +2,7 @@
 //! Hugging Face ViT self-attention, patch embeddings with a resized position table, and the
 //! pre-norm encoder block.
 
-use super::pos::bicubic_hwc;
+use super::pos::{bicubic_hwc, bilinear_hwc};
 use super::weights::Vb;
 use crate::nn::{Conv2d, Ctx, Tensor};
 use anyhow::{bail, ensure, Result};
@@ -127,6 +127,17 @@ impl SelfAttention {
     }
 }
 
+/// How a position table is brought to another grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PosResize {
+    /// ViT / DINOv2: bicubic, and only when the grid differs from the table's (or the input
+    /// is not square).
+    Bicubic,
+    /// DPT: bilinear (align_corners=False), always applied (the identity at the native
+    /// grid), so non-square inputs just work.
+    Bilinear,
+}
+
 /// Conv patch embedding, CLS token and the position table (kept on the host: it is resized
 /// there for other input sizes).
 pub struct PatchEmbeddings {
@@ -139,6 +150,7 @@ pub struct PatchEmbeddings {
     pub patch: usize,
     pub dim: usize,
     pub channels: usize,
+    pub resize: PosResize,
 }
 
 impl PatchEmbeddings {
@@ -159,22 +171,17 @@ impl PatchEmbeddings {
             patch,
             dim,
             channels,
+            resize: PosResize::Bicubic,
         })
     }
 
     /// The table added for an input of `h`×`w` pixels: the stored one for a square input of
     /// the table's grid, else its patch part resized (bicubic) to (h/p, w/p), CLS row kept
     /// (transformers 5.x ViT with `interpolate_pos_encoding=True`, and DINOv2).
+    /// With [`PosResize::Bilinear`] the table is always resized bilinearly (DPT).
     pub fn position_table(&self, h: usize, w: usize) -> Vec<f32> {
         let (gh, gw) = (h / self.patch, w / self.patch);
-        if gh * gw == self.side * self.side && h == w {
-            return self.position.clone();
-        }
-        let d = self.dim;
-        let grid = bicubic_hwc(&self.position[d..], self.side, self.side, d, gh, gw);
-        let mut out = self.position[..d].to_vec();
-        out.extend(grid);
-        out
+        resize_position_table(&self.position, self.side, self.dim, gh, gw, self.resize)
     }
 
     /// x [N, C, H, W] → tokens [N, 1 + (H/p)(W/p), D].
@@ -206,6 +213,26 @@ impl PatchEmbeddings {
     }
 }
 
+/// A `[1 + side², dim]` table (CLS row first) for a `gh`×`gw` grid, CLS row kept.
+pub fn resize_position_table(
+    table: &[f32],
+    side: usize,
+    dim: usize,
+    gh: usize,
+    gw: usize,
+    mode: PosResize,
+) -> Vec<f32> {
+    let d = dim;
+    let grid = match mode {
+        PosResize::Bicubic if gh == side && gw == side => return table.to_vec(),
+        PosResize::Bicubic => bicubic_hwc(&table[d..], side, side, d, gh, gw),
+        PosResize::Bilinear => bilinear_hwc(&table[d..], side, side, d, gh, gw),
+    };
+    let mut out = table[..d].to_vec();
+    out.extend(grid);
+    out
+}
+
 /// Pre-norm transformer block: `x += s1·attn(LN1 x); x += s2·mlp(LN2 x)` (s = DINOv2's
 /// layer scale, absent in ViT).
 pub struct Block {
@@ -220,6 +247,37 @@ pub struct Block {
 }
 
 impl Block {
+    /// The HF ViT layer layout (`layernorm_before`, `attention.attention.{query,key,value}`,
+    /// `attention.output.dense`, `layernorm_after`, `intermediate.dense`, `output.dense`),
+    /// shared by ViTModel and DPT; `vb` points at `encoder.layer`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn load_vit_layers(
+        vb: &Vb,
+        count: usize,
+        dim: usize,
+        heads: usize,
+        intermediate: usize,
+        eps: f64,
+        qkv_bias: bool,
+        act: Activation,
+    ) -> Result<Vec<Block>> {
+        (0..count)
+            .map(|i| {
+                let l = vb.pp(i);
+                Ok(Block {
+                    norm1: LayerNorm::load(&l.pp("layernorm_before"), dim, eps)?,
+                    attention: SelfAttention::load(&l.pp("attention"), dim, heads, qkv_bias)?,
+                    scale1: None,
+                    norm2: LayerNorm::load(&l.pp("layernorm_after"), dim, eps)?,
+                    fc1: Linear::load(&l.pp("intermediate.dense"), dim, intermediate, true)?,
+                    fc2: Linear::load(&l.pp("output.dense"), intermediate, dim, true)?,
+                    scale2: None,
+                    act,
+                })
+            })
+            .collect()
+    }
+
     pub fn forward(&self, ctx: &Ctx, x: &Tensor) -> Result<Tensor> {
         let scaled = |y: Tensor, s: &Option<Tensor>| match s {
             Some(s) => ctx.mul(&y, s),
@@ -243,4 +301,86 @@ pub struct ViTOutput {
     pub hidden_states: Vec<Tensor>,
     /// After the final layer norm: [N, 1 + tokens, D].
     pub last_hidden_state: Tensor,
+}
+
+/// conv2d that stays under the adapter's storage-binding limit: when the im2col buffer of
+/// the whole call would not fit (DPT's head and fusion convs at 384² and above do not on
+/// lavapipe's 128 MiB), the batch is split, then the output rows are done in bands of the
+/// explicitly padded input. Same result and gradient as one call (the parts are joined with
+/// concat).
+pub fn conv2d_fit(
+    ctx: &Ctx,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    p: Conv2d,
+) -> Result<Tensor> {
+    ensure!(
+        x.rank() == 4 && weight.rank() == 4,
+        "conv2d of {:?} with weight {:?}",
+        x.shape(),
+        weight.shape()
+    );
+    let info = &ctx.gpu.info;
+    let limit = info.max_storage_binding.min(info.max_buffer_size);
+    conv2d_within(ctx, x, weight, bias, p, limit)
+}
+
+/// [`conv2d_fit`] with the byte limit given (tests use a small one).
+pub fn conv2d_within(
+    ctx: &Ctx,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    p: Conv2d,
+    limit: u64,
+) -> Result<Tensor> {
+    let (n, c, h, w) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+    let (kh, kw) = (weight.shape()[2], weight.shape()[3]);
+    let oh = Conv2d::out_size(h, kh, p.stride.0, p.padding.0, p.dilation.0);
+    let ow = Conv2d::out_size(w, kw, p.stride.1, p.padding.1, p.dilation.1);
+    let (Some(oh), Some(ow)) = (oh, ow) else {
+        bail!("conv2d kernel {kh}×{kw} larger than padded input {h}×{w}");
+    };
+    let row_bytes = (c * kh * kw * ow * 4) as u64;
+    let sample_bytes = row_bytes * oh as u64;
+    if sample_bytes * n as u64 <= limit {
+        return ctx.conv2d(x, weight, bias, p);
+    }
+    if n > 1 {
+        let per = ((limit / sample_bytes.max(1)) as usize).max(1);
+        let parts = (0..n)
+            .step_by(per)
+            .map(|s| {
+                let xs = ctx.narrow(x, 0, s, per.min(n - s))?;
+                conv2d_within(ctx, &xs, weight, bias, p, limit)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        return ctx.concat(&parts.iter().collect::<Vec<_>>(), 0);
+    }
+    let band = (limit / row_bytes.max(1)) as usize;
+    ensure!(
+        band > 0,
+        "conv2d of {:?} with weight {:?}: one output row's im2col buffer ({} MiB) is above          the adapter's storage-binding limit ({} MiB)",
+        x.shape(),
+        weight.shape(),
+        row_bytes >> 20,
+        limit >> 20
+    );
+    let (ph, pw) = p.padding;
+    let xp = ctx.pad(x, &[(0, 0), (0, 0), (ph, ph), (pw, pw)])?;
+    let q = Conv2d {
+        padding: (0, 0),
+        ..p
+    };
+    let span = p.dilation.0 * (kh - 1) + 1;
+    let mut parts = vec![];
+    for o0 in (0..oh).step_by(band) {
+        let rows = band.min(oh - o0);
+        let start = o0 * p.stride.0;
+        let len = (rows - 1) * p.stride.0 + span;
+        let xs = ctx.narrow(&xp, 2, start, len)?;
+        parts.push(ctx.conv2d(&xs, weight, bias, q)?);
+    }
+    ctx.concat(&parts.iter().collect::<Vec<_>>(), 2)
 }

@@ -4,6 +4,7 @@
 //!
 //! - [`vit::ViTModel`]: DINO (facebook/dino-vit*), `last_hidden_state`;
 //! - [`dinov2::Dinov2Model`]: DINOv2 (facebook/dinov2-*);
+//! - [`bit::Bit`]: the BiT backbone of DPT-Hybrid;
 //! - [`lpips::Lpips`]: LPIPS v0.1 with an AlexNet or VGG16 trunk.
 //!
 //! ```no_run
@@ -16,6 +17,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod bit;
 pub mod dinov2;
 pub mod hub;
 pub mod layers;
@@ -24,6 +26,7 @@ pub mod pos;
 pub mod vit;
 pub mod weights;
 
+pub use bit::{Bit, BitConfig};
 pub use dinov2::{Dinov2Config, Dinov2Model};
 pub use hub::ModelDir;
 pub use lpips::{Lpips, LpipsNet};

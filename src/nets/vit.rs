@@ -3,9 +3,7 @@
 //! `vit.` prefix is stripped.
 
 use super::hub::{read_config, ModelDir};
-use super::layers::{
-    Activation, Block, LayerNorm, Linear, PatchEmbeddings, SelfAttention, ViTOutput,
-};
+use super::layers::{Activation, Block, LayerNorm, PatchEmbeddings, ViTOutput};
 use super::weights::{Loader, Vb, Weights};
 use crate::nn::{Ctx, Tensor};
 use anyhow::{ensure, Result};
@@ -42,7 +40,7 @@ pub(crate) fn d3() -> usize {
 pub(crate) fn d12() -> usize {
     12
 }
-fn d16() -> usize {
+pub(crate) fn d16() -> usize {
     16
 }
 fn d224() -> usize {
@@ -57,7 +55,7 @@ fn d3072() -> usize {
 pub(crate) fn gelu() -> String {
     "gelu".into()
 }
-fn eps12() -> f64 {
+pub(crate) fn eps12() -> f64 {
     1e-12
 }
 pub(crate) fn yes() -> bool {
@@ -144,27 +142,16 @@ impl ViTModel {
             PatchEmbeddings::load(&vb.pp("embeddings"), c.num_channels, d, c.patch_size, side)?;
         vb.skip("embeddings.mask_token");
         let act = Activation::from_hf(&c.hidden_act)?;
-        let layers = (0..c.num_hidden_layers)
-            .map(|i| {
-                let l = vb.pp("encoder.layer").pp(i);
-                let eps = c.layer_norm_eps;
-                Ok(Block {
-                    norm1: LayerNorm::load(&l.pp("layernorm_before"), d, eps)?,
-                    attention: SelfAttention::load(
-                        &l.pp("attention"),
-                        d,
-                        c.num_attention_heads,
-                        c.qkv_bias,
-                    )?,
-                    scale1: None,
-                    norm2: LayerNorm::load(&l.pp("layernorm_after"), d, eps)?,
-                    fc1: Linear::load(&l.pp("intermediate.dense"), d, c.intermediate_size, true)?,
-                    fc2: Linear::load(&l.pp("output.dense"), c.intermediate_size, d, true)?,
-                    scale2: None,
-                    act,
-                })
-            })
-            .collect::<Result<_>>()?;
+        let layers = Block::load_vit_layers(
+            &vb.pp("encoder.layer"),
+            c.num_hidden_layers,
+            d,
+            c.num_attention_heads,
+            c.intermediate_size,
+            c.layer_norm_eps,
+            c.qkv_bias,
+            act,
+        )?;
         Ok(ViTModel {
             config: c.clone(),
             embeddings,

@@ -183,6 +183,28 @@ impl<'a> Loader<'a> {
         }
     }
 
+    /// Uploads `f(values of key)` (a load-time transform of a constant weight, e.g. BiT's
+    /// weight standardisation); a zero placeholder when missing or mis-shaped.
+    pub fn tensor_with(
+        &self,
+        key: &str,
+        shape: &[usize],
+        f: impl FnOnce(&[f32]) -> Vec<f32>,
+    ) -> Result<Tensor> {
+        match self.host(key, shape) {
+            Some(t) => {
+                let v = f(&t.data);
+                anyhow::ensure!(v.len() == t.data.len(), "{key}: transform changed the size");
+                if self.f16 {
+                    self.ctx.weight(&v, shape)
+                } else {
+                    self.ctx.from_slice(&v, shape)
+                }
+            }
+            None => self.ctx.zeros(shape),
+        }
+    }
+
     /// Fails, listing every problem, unless each requested key was found with its shape
     /// and every stored key was requested or matches one of `ignore` (key prefixes).
     pub fn finish(self, model: &str, ignore: &[&str]) -> Result<()> {
@@ -252,6 +274,16 @@ impl<'a> Vb<'a> {
 
     pub fn host(&self, name: &str, shape: &[usize]) -> Option<&'a HostTensor> {
         self.loader.host(&self.key(name), shape)
+    }
+
+    /// See [`Loader::tensor_with`].
+    pub fn get_with(
+        &self,
+        name: &str,
+        shape: &[usize],
+        f: impl FnOnce(&[f32]) -> Vec<f32>,
+    ) -> Result<Tensor> {
+        self.loader.tensor_with(&self.key(name), shape, f)
     }
 
     pub fn contains(&self, name: &str) -> bool {
