@@ -4,7 +4,8 @@
 //!
 //! - [`vit::ViTModel`]: DINO (facebook/dino-vit*), `last_hidden_state`;
 //! - [`dinov2::Dinov2Model`]: DINOv2 (facebook/dinov2-*);
-//! - [`bit::Bit`]: the BiT backbone of DPT-Hybrid;
+//! - [`dpt::DptForDepthEstimation`]: DPT depth (Intel/dpt-large, Intel/dpt-hybrid-midas with
+//!   its [`bit::Bit`] backbone);
 //! - [`lpips::Lpips`]: LPIPS v0.1 with an AlexNet or VGG16 trunk.
 //!
 //! ```no_run
@@ -19,6 +20,7 @@
 
 pub mod bit;
 pub mod dinov2;
+pub mod dpt;
 pub mod hub;
 pub mod layers;
 pub mod lpips;
@@ -28,6 +30,7 @@ pub mod weights;
 
 pub use bit::{Bit, BitConfig};
 pub use dinov2::{Dinov2Config, Dinov2Model};
+pub use dpt::{DPTConfig, DptForDepthEstimation, DptOutput};
 pub use hub::ModelDir;
 pub use lpips::{Lpips, LpipsNet};
 pub use vit::{ViTConfig, ViTModel};
