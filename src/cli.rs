@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
 mod commands;
+mod depth;
 mod nets;
 pub use commands::train_config as commands_train_config;
 pub use commands::{prior_preset, MONO_DEPTH_WEIGHT};
@@ -43,6 +44,28 @@ pub enum Command {
     /// Network weights: check what loads, run a network on tensors.
     #[command(subcommand)]
     Nets(NetsCommand),
+    /// Monocular depth with DPT (e.g. Intel/dpt-hybrid-midas): OUT/STEM.npy (float32 relative
+    /// inverse depth at the image size) and OUT/STEM.png (16-bit) per image, the maps
+    /// `gsd train --mono-depth OUT` reads.
+    Depth(DepthArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct DepthArgs {
+    /// Images (PNG, JPEG); each map is named by the image's file stem.
+    #[arg(required = true)]
+    pub images: Vec<PathBuf>,
+    /// DPT model: a folder (config.json + model.safetensors) or a cached Hub id such as
+    /// Intel/dpt-hybrid-midas or Intel/dpt-large (never downloaded).
+    #[arg(long)]
+    pub weights: String,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Network input size: MiDaS' "minimal" aspect-keeping resize towards SIZE×SIZE (the
+    /// shorter side → SIZE for larger images), sides rounded to multiples of 32.
+    #[arg(long, default_value_t = 384)]
+    pub size: u32,
 }
 
 #[derive(Subcommand, Debug)]
@@ -51,8 +74,9 @@ pub enum NetsCommand {
     /// --weights, the usable models in the Hugging Face cache.
     Check(NetsCheckArgs),
     /// Run a network on tensors of a safetensors file: dino/dinov2 read `input`
-    /// [N,3,H,W] (normalised) and write `last_hidden_state`; lpips reads `input0`, `input1`
-    /// in [-1,1] and writes `output` [N,1,1,1].
+    /// [N,3,H,W] (normalised) and write `last_hidden_state`; dpt reads `input` [N,3,H,W] in
+    /// [-1,1] and writes `output`, the predicted depth [N,H',W']; lpips reads `input0`,
+    /// `input1` in [-1,1] and writes `output` [N,1,1,1].
     Run(NetsRunArgs),
 }
 
@@ -66,7 +90,7 @@ pub struct NetsCheckArgs {
 
 #[derive(Args, Debug)]
 pub struct NetsRunArgs {
-    /// dino, dinov2 or lpips.
+    /// dino, dinov2, dpt or lpips.
     pub net: String,
     /// Model folder, cached Hub id, or (lpips) the weights file.
     #[arg(long)]
@@ -249,6 +273,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => commands::eval(cli.adapter.as_deref(), &a),
         Command::Nets(NetsCommand::Check(a)) => nets::check(cli.adapter.as_deref(), &a),
         Command::Nets(NetsCommand::Run(a)) => nets::run(cli.adapter.as_deref(), &a),
+        Command::Depth(a) => depth::run(cli.adapter.as_deref(), &a),
     }
 }
 

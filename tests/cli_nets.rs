@@ -23,6 +23,8 @@ fn check_lists_fixture_networks_and_fails_on_bad_ones() {
     lpips_fixture_weights("lpips_alex").save(&lp, None).unwrap();
     let dino = fixture("dino");
     let dinov2 = fixture("dinov2");
+    let dpt = fixture("dpt_large");
+    let hybrid = fixture("dpt_hybrid");
     gsd(&[
         "nets",
         "check",
@@ -30,6 +32,10 @@ fn check_lists_fixture_networks_and_fails_on_bad_ones() {
         dino.to_str().unwrap(),
         "--weights",
         dinov2.to_str().unwrap(),
+        "--weights",
+        dpt.to_str().unwrap(),
+        "--weights",
+        hybrid.to_str().unwrap(),
         "--weights",
         lp.to_str().unwrap(),
     ])
@@ -66,6 +72,26 @@ fn run_dino_and_lpips_reproduce_the_fixtures() {
         &want.host("output").data,
     );
     assert!(e <= 1e-4, "dino via CLI rel err {e:.2e}");
+
+    for (name, case) in [("dpt_large", "io_48x48"), ("dpt_hybrid", "io_64x64")] {
+        let input = fixture(&format!("{name}/{case}.safetensors"));
+        gsd(&[
+            "nets",
+            "run",
+            "dpt",
+            "--weights",
+            fixture(name).to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ])
+        .unwrap();
+        let got = gsd::nets::Weights::from_file(&out).unwrap();
+        let want = Io::load(&format!("{name}/{case}.safetensors"));
+        let e = rel_err(&got.get("output").unwrap().data, &want.host("output").data);
+        assert!(e <= 1e-4, "{name} via CLI rel err {e:.2e}");
+    }
 
     let lp = dir.join("lpips_vgg.safetensors");
     lpips_fixture_weights("lpips_vgg").save(&lp, None).unwrap();

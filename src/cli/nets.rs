@@ -5,7 +5,8 @@ use super::{NetsCheckArgs, NetsRunArgs};
 use crate::gpu::Gpu;
 use crate::nets::hub::{hf_hub_cache, read_config};
 use crate::nets::{
-    Dinov2Config, Dinov2Model, Lpips, LpipsNet, ModelDir, ViTConfig, ViTModel, Weights,
+    DPTConfig, Dinov2Config, Dinov2Model, DptForDepthEstimation, Lpips, LpipsNet, ModelDir,
+    ViTConfig, ViTModel, Weights,
 };
 use crate::nn::{Ctx, Tensor};
 use anyhow::{bail, Context, Result};
@@ -16,6 +17,7 @@ use std::sync::Arc;
 enum Found {
     Vit(ModelDir, ViTConfig),
     Dinov2(ModelDir, Dinov2Config),
+    Dpt(ModelDir, Box<DPTConfig>),
     Lpips(PathBuf, LpipsNet),
 }
 
@@ -24,6 +26,8 @@ impl Found {
         match self {
             Found::Vit(..) => "dino (ViTModel)".into(),
             Found::Dinov2(..) => "dinov2 (Dinov2Model)".into(),
+            Found::Dpt(_, c) if c.is_hybrid => "dpt hybrid (DPTForDepthEstimation, BiT)".into(),
+            Found::Dpt(..) => "dpt (DPTForDepthEstimation)".into(),
             Found::Lpips(_, n) => format!("lpips v0.1 {}", n.name()),
         }
     }
@@ -48,8 +52,12 @@ fn identify(path: &str) -> Result<Found> {
             dir,
             read_config(&cfg, Dinov2Config::from_json)?,
         )),
+        Some("dpt") => Ok(Found::Dpt(
+            dir,
+            Box::new(read_config(&cfg, DPTConfig::from_json)?),
+        )),
         other => bail!(
-            "{}: model_type {other:?} is not supported (vit, dinov2)",
+            "{}: model_type {other:?} is not supported (vit, dinov2, dpt)",
             cfg.display()
         ),
     }
@@ -68,6 +76,11 @@ fn check_one(ctx: &Ctx, f: &Found) -> Result<Weights> {
             Dinov2Model::new(ctx, c, &w)?;
             w
         }
+        Found::Dpt(d, c) => {
+            let w = d.weights()?;
+            DptForDepthEstimation::new(ctx, c, &w)?;
+            w
+        }
         Found::Lpips(p, n) => {
             let w = Weights::from_file(p)?;
             Lpips::new(ctx, *n, &w)?;
@@ -76,7 +89,7 @@ fn check_one(ctx: &Ctx, f: &Found) -> Result<Weights> {
     })
 }
 
-/// Hub ids of cached models that `gsd nets` can load (DINO, DINOv2 by their config).
+/// Hub ids of cached models that `gsd nets` can load (DINO, DINOv2, DPT by their config).
 fn cached_models() -> Vec<String> {
     let Some(cache) = hf_hub_cache() else {
         return vec![];
@@ -89,7 +102,11 @@ fn cached_models() -> Vec<String> {
         .filter_map(|e| {
             let name = e.file_name().to_string_lossy().to_string();
             let id = name.strip_prefix("models--")?.replacen("--", "/", 1);
-            matches!(identify(&id), Ok(Found::Vit(..) | Found::Dinov2(..))).then_some(id)
+            matches!(
+                identify(&id),
+                Ok(Found::Vit(..) | Found::Dinov2(..) | Found::Dpt(..))
+            )
+            .then_some(id)
         })
         .collect();
     out.sort();
@@ -155,8 +172,9 @@ pub fn run(adapter: Option<&str>, a: &NetsRunArgs) -> Result<()> {
     let want = match a.net.as_str() {
         "dino" => matches!(found, Found::Vit(..)),
         "dinov2" => matches!(found, Found::Dinov2(..)),
+        "dpt" => matches!(found, Found::Dpt(..)),
         "lpips" => matches!(found, Found::Lpips(..)),
-        n => bail!("unknown network {n:?} (dino, dinov2, lpips)"),
+        n => bail!("unknown network {n:?} (dino, dinov2, dpt, lpips)"),
     };
     if !want {
         bail!(
@@ -183,6 +201,10 @@ pub fn run(adapter: Option<&str>, a: &NetsRunArgs) -> Result<()> {
                 "last_hidden_state",
                 m.forward(&ctx, &input(&io, &ctx, "input")?)?,
             )
+        }
+        Found::Dpt(d, c) => {
+            let m = DptForDepthEstimation::new(&ctx, c, &d.weights()?)?;
+            ("output", m.forward(&ctx, &input(&io, &ctx, "input")?)?)
         }
         Found::Lpips(p, n) => {
             let m = Lpips::new(&ctx, *n, &Weights::from_file(p)?)?;

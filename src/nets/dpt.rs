@@ -787,3 +787,72 @@ impl DptForDepthEstimation {
         })
     }
 }
+
+/// The network input size for a `w`×`h` image, as the MiDaS / FSGS DPT transform
+/// (`Resize(size, size, keep_aspect_ratio=True, ensure_multiple_of=32,
+/// resize_method="minimal")`): one scale for both axes, the one closer to 1 of the two that
+/// would reach `size` (for images larger than `size` on both sides: the shorter side →
+/// `size`), each side then rounded to a multiple of 32 (numpy's half-to-even, at least 32).
+pub fn midas_input_size(w: usize, h: usize, size: usize) -> (usize, usize) {
+    let (sw, sh) = (size as f64 / w as f64, size as f64 / h as f64);
+    let s = if (1.0 - sw).abs() < (1.0 - sh).abs() {
+        sw
+    } else {
+        sh
+    };
+    let fit = |v: f64| (((v / 32.0).round_ties_even() as usize) * 32).max(32);
+    (fit(w as f64 * s), fit(h as f64 * s))
+}
+
+/// Relative inverse depth of an RGB image (`rgb` [h·w·3] interleaved, in [0, 1]) at the
+/// image's own size: resized to [`midas_input_size`] with bicubic (torch / cv2 INTER_CUBIC
+/// kernel, A = −0.75, no antialiasing, as MiDaS' cv2 resize), normalised to
+/// (x − 0.5)/0.5, run, and the prediction resized back bilinearly (align_corners=False;
+/// MiDaS uses bicubic there, the difference is sub-pixel smoothing). Row-major [h·w].
+pub fn estimate_depth(
+    ctx: &Ctx,
+    model: &DptForDepthEstimation,
+    rgb: &[f32],
+    w: usize,
+    h: usize,
+    size: usize,
+) -> Result<Vec<f32>> {
+    ensure!(
+        rgb.len() == w * h * 3 && w > 0 && h > 0,
+        "{} values for a {w}×{h} RGB image",
+        rgb.len()
+    );
+    let (iw, ih) = midas_input_size(w, h, size);
+    let resized = super::pos::bicubic_hwc(rgb, h, w, 3, ih, iw);
+    let mut chw = vec![0f32; 3 * ih * iw];
+    for (p, px) in resized.chunks_exact(3).enumerate() {
+        for (c, &v) in px.iter().enumerate() {
+            chw[c * ih * iw + p] = (v - 0.5) / 0.5;
+        }
+    }
+    let _ng = ctx.no_grad();
+    let x = ctx.from_slice(&chw, &[1, 3, ih, iw])?;
+    let y = model.forward(ctx, &x)?;
+    let (oh, ow) = (y.shape()[1], y.shape()[2]);
+    let pred = ctx.to_vec(&y);
+    ctx.trim_pool();
+    Ok(super::pos::bilinear_hwc(&pred, oh, ow, 1, h, w))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::midas_input_size;
+
+    #[test]
+    fn midas_minimal_resize_rule() {
+        // a 4:3 photo: the shorter side goes to 384
+        assert_eq!(midas_input_size(4032, 3024, 384), (512, 384));
+        assert_eq!(midas_input_size(1008, 756, 384), (512, 384));
+        // smaller than 384: the scale closer to 1 (the longer side → 384)
+        assert_eq!(midas_input_size(200, 150, 384), (384, 288));
+        assert_eq!(midas_input_size(384, 384, 384), (384, 384));
+        // rounding to multiples of 32, never below 32
+        assert_eq!(midas_input_size(1000, 10, 384), (384, 32));
+        assert_eq!(midas_input_size(256, 192, 64), (96, 64));
+    }
+}

@@ -14,7 +14,8 @@
 //! The maps of a run are converted once into `RUN/mono_depth/STEM.npy` (float32, H×W at the
 //! train resolution), which is what training (and `--resume`) reads: a run folder is
 //! self-contained. [`MonoDepthSource`] is the one place a new source plugs in (a DPT network
-//! estimating the maps from the train images, later).
+//! estimating the maps from the train images inside the trainer, later; today `gsd depth`
+//! writes such a folder from the images, named by the same stems).
 
 use crate::scene::npy::{read_npy, save_npy_f32};
 use crate::scene::Scene;

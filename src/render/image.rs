@@ -75,3 +75,15 @@ pub fn save_depth(
     save_atomic(path, |p| img.save_with_format(p, image::ImageFormat::Png))?;
     Ok(if lo.is_finite() { (lo, hi) } else { (0.0, 0.0) })
 }
+
+/// A 16-bit grayscale PNG (written atomically).
+pub fn save_gray16(path: &Path, px: Vec<u16>, width: u32, height: u32) -> Result<()> {
+    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, px)
+        .with_context(|| {
+            format!(
+                "{}: pixel count does not match {width}x{height}",
+                path.display()
+            )
+        })?;
+    save_atomic(path, |p| img.save_with_format(p, image::ImageFormat::Png))
+}
