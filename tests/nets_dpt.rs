@@ -243,6 +243,8 @@ fn banded_conv_matches_one_call_with_gradient() {
     }
 }
 
+type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+
 fn config_with(name: &str, edit: &dyn Fn(&mut serde_json::Value)) -> anyhow::Result<DPTConfig> {
     let text = std::fs::read_to_string(fixture(&format!("{name}/config.json"))).unwrap();
     let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -252,7 +254,7 @@ fn config_with(name: &str, edit: &dyn Fn(&mut serde_json::Value)) -> anyhow::Res
 
 #[test]
 fn unsupported_configs_are_clear_errors() {
-    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "dpt_large",
             Box::new(|v| v["use_batch_norm_in_fusion_residual"] = true.into()),
@@ -339,6 +341,6 @@ fn hybrid_rejects_sizes_off_the_patch_grid() {
     let model = load(&ctx, "dpt_hybrid");
     let _ng = ctx.no_grad();
     let x = ctx.zeros(&[1, 3, 64, 72]).unwrap();
-    let e = format!("{:#}", model.forward(&ctx, &x).err().expect("must fail"));
+    let e = format!("{:#}", model.forward(&ctx, &x).expect_err("must fail"));
     assert!(e.contains("multiples of 16"), "{e}");
 }

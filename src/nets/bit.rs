@@ -109,7 +109,7 @@ enum Global {
 impl Global {
     fn pad(self, k: usize, stride: usize) -> Pad {
         match self {
-            Global::Same if stride == 1 && (k - 1) % 2 == 0 => Pad::Static((k - 1) / 2),
+            Global::Same if stride == 1 && (k - 1).is_multiple_of(2) => Pad::Static((k - 1) / 2),
             Global::Same => Pad::Same,
             Global::Valid => Pad::Static(0),
             Global::Symmetric => Pad::Static((stride - 1 + k - 1) / 2),
