@@ -2,7 +2,7 @@
 //! Hugging Face ViT self-attention, patch embeddings with a resized position table, and the
 //! pre-norm encoder block.
 
-use super::pos::bicubic_hwc;
+use super::pos::{bicubic_hwc, bilinear_hwc};
 use super::weights::Vb;
 use crate::nn::{Conv2d, Ctx, Tensor};
 use anyhow::{bail, ensure, Result};
@@ -133,6 +133,17 @@ impl SelfAttention {
     }
 }
 
+/// How a position table is brought to another grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PosResize {
+    /// ViT / DINOv2: bicubic, and only when the grid differs from the table's (or the input
+    /// is not square).
+    Bicubic,
+    /// DPT: bilinear (align_corners=False), always applied (the identity at the native
+    /// grid), so non-square inputs just work.
+    Bilinear,
+}
+
 /// Conv patch embedding, CLS token and the position table (kept on the host: it is resized
 /// there for other input sizes).
 pub struct PatchEmbeddings {
@@ -145,6 +156,7 @@ pub struct PatchEmbeddings {
     pub patch: usize,
     pub dim: usize,
     pub channels: usize,
+    pub resize: PosResize,
 }
 
 impl PatchEmbeddings {
@@ -165,22 +177,17 @@ impl PatchEmbeddings {
             patch,
             dim,
             channels,
+            resize: PosResize::Bicubic,
         })
     }
 
     /// The table added for an input of `h`×`w` pixels: the stored one for a square input of
     /// the table's grid, else its patch part resized (bicubic) to (h/p, w/p), CLS row kept
     /// (transformers 5.x ViT with `interpolate_pos_encoding=True`, and DINOv2).
+    /// With [`PosResize::Bilinear`] the table is always resized bilinearly (DPT).
     pub fn position_table(&self, h: usize, w: usize) -> Vec<f32> {
         let (gh, gw) = (h / self.patch, w / self.patch);
-        if gh * gw == self.side * self.side && h == w {
-            return self.position.clone();
-        }
-        let d = self.dim;
-        let grid = bicubic_hwc(&self.position[d..], self.side, self.side, d, gh, gw);
-        let mut out = self.position[..d].to_vec();
-        out.extend(grid);
-        out
+        resize_position_table(&self.position, self.side, self.dim, gh, gw, self.resize)
     }
 
     /// x [N, C, H, W] → tokens [N, 1 + (H/p)(W/p), D].
@@ -212,6 +219,26 @@ impl PatchEmbeddings {
     }
 }
 
+/// A `[1 + side², dim]` table (CLS row first) for a `gh`×`gw` grid, CLS row kept.
+pub fn resize_position_table(
+    table: &[f32],
+    side: usize,
+    dim: usize,
+    gh: usize,
+    gw: usize,
+    mode: PosResize,
+) -> Vec<f32> {
+    let d = dim;
+    let grid = match mode {
+        PosResize::Bicubic if gh == side && gw == side => return table.to_vec(),
+        PosResize::Bicubic => bicubic_hwc(&table[d..], side, side, d, gh, gw),
+        PosResize::Bilinear => bilinear_hwc(&table[d..], side, side, d, gh, gw),
+    };
+    let mut out = table[..d].to_vec();
+    out.extend(grid);
+    out
+}
+
 /// Pre-norm transformer block: `x += s1·attn(LN1 x); x += s2·mlp(LN2 x)` (s = DINOv2's
 /// layer scale, absent in ViT).
 pub struct Block {
@@ -226,6 +253,37 @@ pub struct Block {
 }
 
 impl Block {
+    /// The HF ViT layer layout (`layernorm_before`, `attention.attention.{query,key,value}`,
+    /// `attention.output.dense`, `layernorm_after`, `intermediate.dense`, `output.dense`),
+    /// shared by ViTModel and DPT; `vb` points at `encoder.layer`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn load_vit_layers(
+        vb: &Vb,
+        count: usize,
+        dim: usize,
+        heads: usize,
+        intermediate: usize,
+        eps: f64,
+        qkv_bias: bool,
+        act: Activation,
+    ) -> Result<Vec<Block>> {
+        (0..count)
+            .map(|i| {
+                let l = vb.pp(i);
+                Ok(Block {
+                    norm1: LayerNorm::load(&l.pp("layernorm_before"), dim, eps)?,
+                    attention: SelfAttention::load(&l.pp("attention"), dim, heads, qkv_bias)?,
+                    scale1: None,
+                    norm2: LayerNorm::load(&l.pp("layernorm_after"), dim, eps)?,
+                    fc1: Linear::load(&l.pp("intermediate.dense"), dim, intermediate, true)?,
+                    fc2: Linear::load(&l.pp("output.dense"), intermediate, dim, true)?,
+                    scale2: None,
+                    act,
+                })
+            })
+            .collect()
+    }
+
     pub fn forward(&self, ctx: &Ctx, x: &Tensor) -> Result<Tensor> {
         let scaled = |y: Tensor, s: &Option<Tensor>| match s {
             Some(s) => ctx.mul(&y, s),
