@@ -1,8 +1,9 @@
 //! nn kernel throughput: `cargo bench --bench nn`. One line per case:
 //! `nn gemm M×N×K A·Wᵀ|A·B w=F32|F16 ms=<median> gflops=<2MNK / median>`, then conv2d
-//! fused attention and whole networks. NN_BENCH_ONLY=1024,conv,sdpa,dino picks cases.
+//! fused attention and whole networks. NN_BENCH_ONLY=1024,conv,sdpa,dino,dpt picks cases.
 //! GSD_NN_GEMM=BM,BN,BK,TM,TN picks the GEMM tile; NN_BENCH_RUNS the timed runs (default 7).
 
+use gsd::nets::dpt::{DPTConfig, DptForDepthEstimation};
 use gsd::nets::{presets, ViTConfig, ViTModel, Weights};
 use gsd::nn::{Conv2d, Ctx, CtxOptions, GemmTile, Tensor};
 use std::sync::Arc;
@@ -150,6 +151,40 @@ fn dino(ctx: &Ctx) {
     );
 }
 
+/// DPT-Hybrid (the real config, random weights) at 384×512, the input `gsd depth` gives a 4:3
+/// photo: forward only, 2 timed runs (NN_BENCH_NET_RUNS) after a warm-up.
+fn dpt_hybrid(ctx: &Ctx) {
+    let config = DPTConfig::from_json(presets::DPT_HYBRID_MIDAS).unwrap();
+    let model = DptForDepthEstimation::new(ctx, &config, &Weights::random(2)).unwrap();
+    let x = ctx
+        .from_slice(&values(3 * 384 * 512, 10), &[1, 3, 384, 512])
+        .unwrap();
+    let _ng = ctx.no_grad();
+    let runs = std::env::var("NN_BENCH_NET_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2usize);
+    let mut ms: Vec<f64> = (0..=runs)
+        .map(|_| {
+            let t = Instant::now();
+            let y = model.forward(ctx, &x).unwrap();
+            ctx.sync();
+            drop(y);
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .skip(1)
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    println!(
+        "nn dpt_hybrid 384x512 forward ms={:.0} pool_mib={}",
+        ms[ms.len() / 2],
+        {
+            let s = ctx.pool_stats();
+            (s.live_bytes + s.free_bytes) >> 20
+        }
+    );
+}
+
 fn main() {
     let gpu = Arc::new(gsd::gpu::Gpu::new(None).expect("a wgpu adapter"));
     eprintln!("adapter: {} (f16: {})", gpu.info.name, gpu.info.f16);
@@ -186,6 +221,9 @@ fn main() {
     }
     if only.is_empty() || only.contains("dino") {
         dino(&ctx);
+    }
+    if only.is_empty() || only.contains("dpt") {
+        dpt_hybrid(&ctx);
     }
     if only.is_empty() || only.contains("sdpa") {
         for l in [1024, 4096] {

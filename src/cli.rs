@@ -131,9 +131,11 @@ pub struct TrainArgs {
     #[arg(long, value_enum, default_value_t = Prior::None)]
     pub prior: Prior,
     /// Monocular depth maps for the depth loss (paper Eq. 13-14): a folder with one STEM.npy
-    /// (float H×W) or STEM.png (16-bit) per train image, e.g. from `gsd render --path views`.
-    /// Copied into RUN/mono_depth; turns the loss on (depth.weight 0.05) if the config has it off.
-    #[arg(long, value_name = "DIR")]
+    /// (float H×W) or STEM.png (16-bit) per train image (e.g. from `gsd depth` or
+    /// `gsd render --path views`), or `dpt[:MODEL]` to estimate them with DPT (default
+    /// Intel/dpt-hybrid-midas from the Hugging Face cache; a model folder works too).
+    /// Stored in RUN/mono_depth; turns the loss on (depth.weight 0.05) if the config has it off.
+    #[arg(long, value_name = "DIR|dpt[:MODEL]")]
     pub mono_depth: Option<PathBuf>,
     /// Schedule length (steps).
     #[arg(long)]

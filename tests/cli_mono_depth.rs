@@ -117,3 +117,62 @@ fn rendered_views_round_trip_as_mono_depth_and_resume_without_them() {
     assert!(e.contains("neural backend"), "{e}");
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// `--mono-depth dpt:MODEL` estimates the train views' maps with DPT (the tiny fixture model
+/// here) into RUN/mono_depth at the train resolution, and trains with the depth loss on.
+#[test]
+fn dpt_estimates_the_maps_of_a_run() {
+    let base = std::env::temp_dir().join(format!("gsd_cli_mono_dpt_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let run = base.join("run");
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/nn/dpt_hybrid");
+    let spec = format!("dpt:{}", s(&model));
+    ok(&[
+        "train",
+        "--scene",
+        "synthetic",
+        "--views",
+        "3",
+        "--quiet",
+        "--iters",
+        "4",
+        "--mono-depth",
+        &spec,
+        "--set",
+        "depth.dpt_size=64",
+        "--out",
+        s(&run),
+    ]);
+    let maps: Vec<PathBuf> = std::fs::read_dir(run.join("mono_depth"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(maps.len(), 3, "{maps:?}");
+    for m in &maps {
+        let a = read_npy(m).unwrap();
+        assert_eq!(a.shape, [192, 256], "{}", m.display());
+        assert!(a.data.iter().all(|v| v.is_finite()));
+        let (lo, hi) = a.data.iter().fold((f64::MAX, f64::MIN), |(l, h), &v| {
+            (l.min(v as f64), h.max(v as f64))
+        });
+        assert!(hi > lo, "{}: a constant map", m.display());
+    }
+    let cfg = std::fs::read_to_string(run.join("config.json")).unwrap();
+    assert!(cfg.contains(&spec), "config.json records the source");
+    assert!(cfg.contains("\"weight\": 0.05"), "the depth loss is on");
+    // a missing model is a clear error naming it
+    let err = stderr_of_failure(&[
+        "train",
+        "--scene",
+        "synthetic",
+        "--quiet",
+        "--iters",
+        "2",
+        "--mono-depth",
+        "dpt:/nonexistent/dpt-model",
+        "--out",
+        s(&base.join("bad")),
+    ]);
+    assert!(err.contains("/nonexistent/dpt-model"), "{err}");
+    let _ = std::fs::remove_dir_all(&base);
+}

@@ -304,3 +304,14 @@ fn hybrid_rejects_sizes_off_the_patch_grid() {
     let e = format!("{:#}", model.forward(&ctx, &x).expect_err("must fail"));
     assert!(e.contains("multiples of 16"), "{e}");
 }
+
+/// The real DPT-Hybrid config (presets) parses into the Intel/dpt-hybrid-midas layout the
+/// bench builds: ViT-B/16 on BiT stages of 256/512/1024 channels.
+#[test]
+fn hybrid_preset_is_the_real_layout() {
+    let c = DPTConfig::from_json(gsd::nets::presets::DPT_HYBRID_MIDAS).unwrap();
+    assert_eq!((c.hidden_size, c.num_hidden_layers), (768, 12));
+    let bit = c.bit_config().unwrap();
+    assert_eq!(bit.stage_channels(0), 256);
+    assert_eq!(bit.stage_channels(2), 1024);
+}

@@ -81,8 +81,15 @@ pub fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
 
 /// Records the maps' folder and turns the depth loss on where the config has it off.
 fn use_mono_depth(cfg: &mut TrainConfig, dir: &Path, config_name: &str) {
-    let abs = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
-    cfg.depth.maps = Some(abs.display().to_string());
+    let spec = dir.display().to_string();
+    // `dpt` / `dpt:MODEL` unless a folder of that name exists
+    cfg.depth.maps = Some(match crate::prior::mono_depth::dpt_model(&spec) {
+        Some(_) if !dir.is_dir() => spec,
+        _ => std::fs::canonicalize(dir)
+            .unwrap_or_else(|_| dir.to_path_buf())
+            .display()
+            .to_string(),
+    });
     if cfg.depth.weight == 0.0 {
         cfg.depth.weight = MONO_DEPTH_WEIGHT;
         cfg.method = format!("{} + depth correlation", cfg.method);

@@ -115,6 +115,20 @@ fn pick_adapter(adapters: Vec<wgpu::Adapter>, wanted: Option<&str>) -> Result<wg
 }
 
 impl Gpu {
+    /// Another handle on the same adapter, device and queue (buffers are shared; the shader
+    /// and pipeline caches start empty), e.g. for an nn [`Ctx`](crate::nn::Ctx), which owns
+    /// an `Arc<Gpu>`, next to a trainer that borrows this one.
+    pub fn share(&self) -> Gpu {
+        Gpu {
+            adapter: self.adapter.clone(),
+            device: self.device.clone(),
+            queue: self.queue.clone(),
+            info: self.info.clone(),
+            modules: Mutex::default(),
+            pipelines: Mutex::default(),
+        }
+    }
+
     /// Opens the adapter named by `wanted` (substring, case-insensitive), else `GSD_ADAPTER`,
     /// else the highest-performance one.
     pub fn new(wanted: Option<&str>) -> Result<Gpu> {

@@ -133,8 +133,10 @@ impl BitConfig {
         self.global()?;
         Activation::from_hf(&self.hidden_act)?;
         ensure!(
-            !self.depths.is_empty() && self.depths.len() == self.hidden_sizes.len(),
-            "BiT depths {:?} and hidden_sizes {:?} must have the same (non-zero) length",
+            // transformers zips the two lists: extra hidden_sizes (DPT-Hybrid's default 4 for
+            // 3 stages) are unused
+            !self.depths.is_empty() && self.depths.len() <= self.hidden_sizes.len(),
+            "BiT depths {:?} need as many hidden_sizes, got {:?}",
             self.depths,
             self.hidden_sizes
         );

@@ -17,11 +17,15 @@
 //! estimating the maps from the train images inside the trainer, later; today `gsd depth`
 //! writes such a folder from the images, named by the same stems).
 
+use crate::gpu::Gpu;
+use crate::nets::dpt::{estimate_depth, DptForDepthEstimation};
+use crate::nn::Ctx;
 use crate::scene::npy::{read_npy, save_npy_f32};
 use crate::scene::Scene;
 use anyhow::{bail, ensure, Context, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Folder of a run's converted maps.
 pub const CACHE_DIR: &str = "mono_depth";
@@ -32,9 +36,20 @@ pub enum MonoDepthSource {
     /// A folder of maps named by image stem (`gsd train --mono-depth DIR`); converted into the
     /// run folder.
     Dir(PathBuf),
-    /// The run folder's own converted copy (`RUN/mono_depth`, written from a `Dir` source).
+    /// The run folder's own converted copy (`RUN/mono_depth`, written from a `Dir` source or
+    /// by [`estimate_with_dpt`]).
     Cached,
-    // A monocular estimator (DPT) run on the train images will be a third variant here.
+}
+
+/// The DPT checkpoint `--mono-depth dpt` means.
+pub const DPT_DEFAULT: &str = "Intel/dpt-hybrid-midas";
+
+/// The model of a `dpt` / `dpt:MODEL` spec (`--mono-depth`, `depth.maps`), or None for a folder.
+pub fn dpt_model(spec: &str) -> Option<&str> {
+    match spec {
+        "dpt" => Some(DPT_DEFAULT),
+        _ => spec.strip_prefix("dpt:").filter(|m| !m.is_empty()),
+    }
 }
 
 /// One map per train view (scene view index → `[H*W]` at that view's camera size).
@@ -79,6 +94,36 @@ pub fn load(
                 maps.insert(v, read_map(&path, cam.width, cam.height)?);
             }
         }
+    }
+    Ok(maps)
+}
+
+/// The maps of `views` estimated by DPT (`model`: a folder or Hub id, see
+/// [`crate::nets::ModelDir`]) from the train images at network input size `size`, written into
+/// `run_dir/mono_depth` like a converted `Dir` source: relative inverse depth, as DPT gives it
+/// (read with `depth.mono = negated`, FSGS's convention).
+pub fn estimate_with_dpt(
+    gpu: &Gpu,
+    model: &str,
+    size: u32,
+    run_dir: &Path,
+    scene: &Scene,
+    views: &[usize],
+) -> Result<MonoDepthMaps> {
+    let stems = view_stems(scene, views)?;
+    let cache = run_dir.join(CACHE_DIR);
+    let ctx = Ctx::new(Arc::new(gpu.share()));
+    let dpt = DptForDepthEstimation::from_pretrained(&ctx, model)
+        .with_context(|| format!("--mono-depth dpt:{model}"))?;
+    std::fs::create_dir_all(&cache).with_context(|| format!("creating {}", cache.display()))?;
+    let mut maps = MonoDepthMaps::new();
+    for (&v, stem) in views.iter().zip(&stems) {
+        let view = &scene.views[v];
+        let (w, h) = (view.camera.width as usize, view.camera.height as usize);
+        let map = estimate_depth(&ctx, &dpt, &view.image, w, h, size as usize)
+            .with_context(|| format!("DPT depth of train view {}", view.name))?;
+        save_npy_f32(&cache.join(format!("{stem}.npy")), &[h, w], &map)?;
+        maps.insert(v, map);
     }
     Ok(maps)
 }

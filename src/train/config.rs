@@ -93,9 +93,13 @@ pub struct DepthConfig {
     pub mono: MonoKey,
     /// Alpha threshold of the normalised space.
     pub alpha_min: f32,
-    /// Where the maps came from (`--mono-depth DIR`, recorded for provenance). A run always reads
-    /// its own converted copy in RUN/mono_depth/STEM.npy, so resuming needs no DIR.
+    /// Where the maps came from (`--mono-depth DIR`, or `dpt[:MODEL]` for maps DPT estimates
+    /// from the train images; recorded for provenance). A run always reads its own converted
+    /// copy in RUN/mono_depth/STEM.npy, so resuming needs neither.
     pub maps: Option<String>,
+    /// Network input size of the DPT source (MiDaS rule: the side that reaches it, both sides
+    /// multiples of 32; FSGS and MiDaS use 384).
+    pub dpt_size: u32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -153,6 +157,7 @@ impl Default for DepthConfig {
             mono: MonoKey::Negated,
             alpha_min: 0.5,
             maps: None,
+            dpt_size: 384,
         }
     }
 }
@@ -407,6 +412,11 @@ impl TrainConfig {
             (0.0..1.0).contains(&d.alpha_min),
             "depth.alpha_min {} is not in [0, 1)",
             d.alpha_min
+        );
+        anyhow::ensure!(
+            (32..=4096).contains(&d.dpt_size),
+            "depth.dpt_size {} is not in 32..=4096",
+            d.dpt_size
         );
         anyhow::ensure!(
             (0.0..1.0).contains(&self.drop.rate),

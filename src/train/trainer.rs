@@ -733,12 +733,28 @@ fn attach_mono_depth(trainer: &mut Trainer, out: &Path, resumed: bool) -> Result
     }
     let source = match &d.maps {
         _ if resumed && cache.is_dir() => MonoDepthSource::Cached,
-        Some(dir) if !resumed => MonoDepthSource::Dir(PathBuf::from(dir)),
+        Some(spec) if !resumed => match mono_depth::dpt_model(spec) {
+            Some(model) => {
+                let (model, size) = (model.to_string(), d.dpt_size);
+                eprintln!("estimating monocular depth of the train views with DPT ({model})");
+                let maps = mono_depth::estimate_with_dpt(
+                    trainer.gpu,
+                    &model,
+                    size,
+                    out,
+                    &trainer.scene,
+                    &trainer.split.train,
+                )
+                .context("monocular depth maps")?;
+                return trainer.set_mono_depth(&maps);
+            }
+            None => MonoDepthSource::Dir(PathBuf::from(spec)),
+        },
         _ => {
             anyhow::ensure!(
                 d.weight == 0.0,
                 "depth.weight is {} but the run has no monocular depth maps (none in {}); give \
-                 them to a new run with --mono-depth DIR",
+                 them to a new run with --mono-depth DIR or --mono-depth dpt[:MODEL]",
                 d.weight,
                 cache.display()
             );
