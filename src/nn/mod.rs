@@ -47,6 +47,7 @@ pub mod tensor;
 pub use autograd::{GradGuard, Grads};
 pub use ctx::{Ctx, CtxOptions};
 pub use kernels::shader_sources;
+pub use ops::compose::AaFilter;
 pub use ops::conv::Conv2d;
 pub use ops::elementwise::{BinaryOp, UnaryOp};
 pub use ops::matmul::GemmTile;
