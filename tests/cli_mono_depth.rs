@@ -152,9 +152,10 @@ fn dpt_estimates_the_maps_of_a_run() {
         let a = read_npy(m).unwrap();
         assert_eq!(a.shape, [192, 256], "{}", m.display());
         assert!(a.data.iter().all(|v| v.is_finite()));
-        let (lo, hi) = a.data.iter().fold((f64::MAX, f64::MIN), |(l, h), &v| {
-            (l.min(v as f64), h.max(v as f64))
-        });
+        let (lo, hi) = a
+            .data
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(l, h), &v| (l.min(v), h.max(v)));
         assert!(hi > lo, "{}: a constant map", m.display());
     }
     let cfg = std::fs::read_to_string(run.join("config.json")).unwrap();

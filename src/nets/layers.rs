@@ -122,7 +122,7 @@ impl SelfAttention {
         let v = split(self.value.forward(ctx, x)?)?;
         // the fused kernel: no T×T score matrix, and no GEMM on token counts like 197 that
         // miss the aligned fast path; eager softmax only for head sizes it does not take
-        let o = if hd % 4 == 0 && hd <= 128 {
+        let o = if hd.is_multiple_of(4) && hd <= 128 {
             ctx.sdpa(&q, &k, &v, scale)?
         } else {
             ctx.attention(&q, &k, &v, scale)?

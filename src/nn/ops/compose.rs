@@ -278,7 +278,7 @@ fn bicubic_corners_matrix(size: usize, out: usize) -> Vec<f64> {
 fn svd_matrix(size: usize, out: usize) -> Vec<f32> {
     let sigma = ((size as f64 / out as f64 - 1.0) / 2.0).max(0.001);
     let mut ks = (4.0 * sigma).max(3.0) as usize;
-    if ks % 2 == 0 {
+    if ks.is_multiple_of(2) {
         ks += 1;
     }
     let half = (ks / 2) as f64;
