@@ -2,6 +2,9 @@
 //! `nn gemm M×N×K A·Wᵀ|A·B w=F32|F16 ms=<median> gflops=<2MNK / median>`, then conv2d
 //! fused attention and whole networks. NN_BENCH_ONLY=1024,conv,sdpa,dino picks cases.
 //! GSD_NN_GEMM=BM,BN,BK,TM,TN picks the GEMM tile; NN_BENCH_RUNS the timed runs (default 7).
+//! GEMM lines end with `cpu_ms=<least process CPU ms of a run>` (all threads; a fairer
+//! figure than wall time on a loaded machine).
+//! NN_BENCH_ROWS compares CPU-kernel variants at 1024³ (see `main`).
 
 use gsd::nets::{presets, ViTConfig, ViTModel, Weights};
 use gsd::nn::{Conv2d, Ctx, CtxOptions, GemmTile, Tensor};
@@ -25,22 +28,57 @@ fn runs() -> usize {
         .unwrap_or(7)
 }
 
-/// Median ms of `f` (each run submitted and waited for), after one warm-up.
+/// CPU time of this process (all threads, the CPU adapter's workers included) in ms: the
+/// sum of /proc/self/task/*/schedstat (Linux; 0 elsewhere). Threads that ended are not
+/// counted, so only differences over a span where the threads live are meaningful.
+fn cpu_ms() -> f64 {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+        return 0.0;
+    };
+    let mut ns = 0u64;
+    for e in dir.flatten() {
+        if let Ok(s) = std::fs::read_to_string(e.path().join("schedstat")) {
+            ns += s
+                .split_whitespace()
+                .next()
+                .and_then(|x| x.parse::<u64>().ok())
+                .unwrap_or(0);
+        }
+    }
+    ns as f64 / 1e6
+}
+
+thread_local! {
+    /// Least CPU ms of one timed run of the last `time` call.
+    static LAST_CPU_MS: std::cell::Cell<f64> = const { std::cell::Cell::new(0.0) };
+}
+
+/// Median ms of `f` (each run submitted and waited for), after one warm-up; the least CPU
+/// ms of a run lands in LAST_CPU_MS.
 fn time(ctx: &Ctx, f: &dyn Fn() -> Tensor) -> f64 {
     let _ng = ctx.no_grad();
     drop(f());
     ctx.sync();
+    let mut cpu = f64::INFINITY;
     let mut ms: Vec<f64> = (0..runs())
         .map(|_| {
+            let c = cpu_ms();
             let t = Instant::now();
             let y = f();
             ctx.sync();
             drop(y);
-            t.elapsed().as_secs_f64() * 1e3
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            cpu = cpu.min(cpu_ms() - c);
+            ms
         })
         .collect();
+    LAST_CPU_MS.set(cpu);
     ms.sort_by(f64::total_cmp);
     ms[ms.len() / 2]
+}
+
+fn last_cpu_ms() -> f64 {
+    LAST_CPU_MS.get()
 }
 
 fn gemm(ctx: &Ctx, m: usize, n: usize, k: usize, f16: bool) {
@@ -54,9 +92,10 @@ fn gemm(ctx: &Ctx, m: usize, n: usize, k: usize, f16: bool) {
     };
     let ms = time(ctx, &|| ctx.linear(&a, &w, None).unwrap());
     println!(
-        "nn gemm {m}x{n}x{k} A·Wᵀ w={:?} ms={ms:.2} gflops={:.1}",
+        "nn gemm {m}x{n}x{k} A·Wᵀ w={:?} ms={ms:.2} gflops={:.1} cpu_ms={:.1}",
         w.dtype(),
-        2.0 * (m * n * k) as f64 / ms / 1e6
+        2.0 * (m * n * k) as f64 / ms / 1e6,
+        last_cpu_ms()
     );
 }
 
@@ -66,8 +105,9 @@ fn gemm_kn(ctx: &Ctx, m: usize, n: usize, k: usize) {
     let b = ctx.from_slice(&values(n * k, 2), &[k, n]).unwrap();
     let ms = time(ctx, &|| ctx.matmul(&a, &b).unwrap());
     println!(
-        "nn gemm {m}x{n}x{k} A·B w=F32 ms={ms:.2} gflops={:.1}",
-        2.0 * (m * n * k) as f64 / ms / 1e6
+        "nn gemm {m}x{n}x{k} A·B w=F32 ms={ms:.2} gflops={:.1} cpu_ms={:.1}",
+        2.0 * (m * n * k) as f64 / ms / 1e6,
+        last_cpu_ms()
     );
 }
 
@@ -171,6 +211,30 @@ fn main() {
         ctx.gpu.info.subgroup_min,
         ctx.gpu.info.subgroup_max
     );
+    // NN_BENCH_ROWS=V1;V2;… (each `-` for the built-in CPU kernel or a GSD_NN_ROWS_WGSL
+    // value PATH:TM:BN): the 1024³ GEMMs of every variant in turn, NN_BENCH_ROUNDS times
+    // (default 3), so variants are compared under the same load; nothing else runs.
+    if let Ok(list) = std::env::var("NN_BENCH_ROWS") {
+        let rounds = std::env::var("NN_BENCH_ROUNDS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(3);
+        for round in 0..rounds {
+            for v in list.split(';').filter(|v| !v.is_empty()) {
+                if v == "-" {
+                    std::env::remove_var("GSD_NN_ROWS_WGSL");
+                } else {
+                    std::env::set_var("GSD_NN_ROWS_WGSL", v);
+                }
+                println!("round {round} rows {v}");
+                for f16 in [false, true] {
+                    gemm(&ctx, 1024, 1024, 1024, f16);
+                }
+                gemm_kn(&ctx, 1024, 1024, 1024);
+            }
+        }
+        return;
+    }
     let only = std::env::var("NN_BENCH_ONLY").unwrap_or_default();
     for (m, n, k) in [(256, 256, 256), (1024, 1024, 1024), (2048, 2048, 1024)] {
         if !only.is_empty() && !only.contains(&m.to_string()) {

@@ -57,6 +57,28 @@ fn matmul_aligned_shapes_use_vector_path() {
     }
 }
 
+/// Aligned shapes past one CPU-kernel tile in M and N (128 × 512 there) with K not a multiple
+/// of its k step (8), each transpose.
+#[test]
+fn matmul_aligned_shapes_span_tiles() {
+    let ctx = ctx();
+    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+        let (m, k, n) = (136, 44, 520);
+        let a: &[usize] = if ta { &[k, m] } else { &[m, k] };
+        let b: &[usize] = if tb { &[n, k] } else { &[k, n] };
+        check(
+            &format!("matmul tiles ta={ta} tb={tb}"),
+            &ctx,
+            &[a, b],
+            (-1.0, 1.0),
+            &mm(ta, tb),
+            &|x| matmul(&x[0], &x[1], ta, tb),
+            FWD,
+            BWD,
+        );
+    }
+}
+
 #[test]
 fn matmul_batched_broadcast() {
     let ctx = ctx();
@@ -186,7 +208,7 @@ fn f16_round(v: &[f64]) -> Vec<f64> {
 
 /// f16-stored weights (or their f32 fallback) × f32 activations, accumulated in f32.
 fn f16_weights(ctx: &Ctx, expect: DType) {
-    for (rows, n_in, n_out) in [(13, 37, 21), (64, 64, 68)] {
+    for (rows, n_in, n_out) in [(13, 37, 21), (64, 64, 68), (136, 44, 520)] {
         let x = as_f32(&T::new(&[rows, n_in], rand(rows * n_in, 1, -1.0, 1.0)));
         let w = T::new(&[n_out, n_in], f16_round(&rand(n_in * n_out, 2, -1.0, 1.0)));
         let b = as_f32(&T::new(&[n_out], rand(n_out, 3, -1.0, 1.0)));

@@ -129,12 +129,42 @@ const ROWS_BN: usize = 256;
 
 /// The CPU-adapter kernel (matmul_rows.wgsl) for these transposes and right-hand dtype.
 fn rows_source(ta: bool, tb: bool, b_f16: bool) -> (String, String) {
-    let mut s = set_const(MATMUL_ROWS, "TA", &ta.to_string());
+    (
+        rows_name(ta, tb, b_f16),
+        rows_specialise(MATMUL_ROWS, ta, tb, b_f16),
+    )
+}
+
+fn rows_specialise(src: &str, ta: bool, tb: bool, b_f16: bool) -> String {
+    let mut s = set_const(src, "TA", &ta.to_string());
     s = set_const(&s, "TB", &tb.to_string());
     if b_f16 {
         s = to_f16(&s, "BT");
     }
-    (rows_name(ta, tb, b_f16), s)
+    s
+}
+
+/// Development only: `GSD_NN_ROWS_WGSL=PATH:TM:BN` replaces the CPU-adapter kernel by the
+/// file at PATH (same contract and specialisation constants as matmul_rows.wgsl, e.g. a
+/// variant written by scripts/gen_matmul_rows.py) whose workgroups cover TM rows × BN
+/// columns of C, so variants can be timed without rebuilding. Read at every GEMM; the
+/// kernel is cached per path.
+struct RowsOverride {
+    path: String,
+    tm: usize,
+    bn: usize,
+}
+
+fn rows_override() -> Option<RowsOverride> {
+    let v = std::env::var("GSD_NN_ROWS_WGSL").ok()?;
+    let mut it = v.rsplitn(3, ':');
+    let (bn, tm, path) = (it.next()?, it.next()?, it.next()?);
+    let parsed = RowsOverride {
+        path: path.to_string(),
+        tm: tm.parse().ok()?,
+        bn: bn.parse().ok()?,
+    };
+    (parsed.tm > 0 && parsed.bn > 0).then_some(parsed)
 }
 
 fn rows_name(ta: bool, tb: bool, b_f16: bool) -> String {
@@ -407,9 +437,21 @@ impl Ctx {
         let b_f16 = b.dtype() == DType::F16;
         let aligned = a_cols % 4 == 0 && b_cols % 4 == 0 && n % 4 == 0 && k % 4 == 0;
         if aligned && self.gemm_rows() {
-            let (tiles_m, tiles_n) = (m.div_ceil(ROWS_TM), n.div_ceil(ROWS_BN));
-            let name = rows_name(ta, tb, b_f16);
-            let kern = self.kernel(&name, "matmul_rows", || rows_source(ta, tb, b_f16).1);
+            let ovr = rows_override();
+            let (tm, bn) = ovr.as_ref().map_or((ROWS_TM, ROWS_BN), |o| (o.tm, o.bn));
+            let (tiles_m, tiles_n) = (m.div_ceil(tm), n.div_ceil(bn));
+            let mut name = rows_name(ta, tb, b_f16);
+            if let Some(o) = &ovr {
+                name = format!("{name}@{}", o.path);
+            }
+            let kern = self.kernel(&name, "matmul_rows", || match &ovr {
+                Some(o) => {
+                    let src = std::fs::read_to_string(&o.path)
+                        .unwrap_or_else(|e| panic!("GSD_NN_ROWS_WGSL {}: {e}", o.path));
+                    rows_specialise(&src, ta, tb, b_f16)
+                }
+                None => rows_source(ta, tb, b_f16).1,
+            });
             self.gemm_dispatch(&kern, a, b, bias, &c, [m, n, k], &batch, (tiles_m, tiles_n))?;
             return Ok(c);
         }
