@@ -69,14 +69,7 @@ impl Ctx {
         ow: usize,
         align_corners: bool,
     ) -> Result<Tensor> {
-        let r = x.rank();
-        ensure!(
-            r >= 2 && oh > 0 && ow > 0,
-            "resize of {:?} to {oh}×{ow}",
-            x.shape()
-        );
-        let (h, w) = (x.shape()[r - 2], x.shape()[r - 1]);
-        ensure!(h > 0 && w > 0, "resize of an empty image {:?}", x.shape());
+        let (h, w) = image_size(x, oh, ow)?;
         let ry = self.from_slice(&bilinear_matrix(h, oh, align_corners), &[oh, h])?;
         let rx = self.from_slice(&bilinear_matrix(w, ow, align_corners), &[ow, w])?;
         self.resize_with(x, &ry, &rx)
@@ -85,14 +78,7 @@ impl Ctx {
     /// Nearest resize of NC…HW to (oh, ow), PyTorch `mode="nearest"` (source index
     /// floor(dst · in / out)).
     pub fn resize_nearest(&self, x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
-        let r = x.rank();
-        ensure!(
-            r >= 2 && oh > 0 && ow > 0,
-            "resize of {:?} to {oh}×{ow}",
-            x.shape()
-        );
-        let (h, w) = (x.shape()[r - 2], x.shape()[r - 1]);
-        ensure!(h > 0 && w > 0, "resize of an empty image {:?}", x.shape());
+        let (h, w) = image_size(x, oh, ow)?;
         let ry = self.from_slice(&nearest_matrix(h, oh), &[oh, h])?;
         let rx = self.from_slice(&nearest_matrix(w, ow), &[ow, w])?;
         self.resize_with(x, &ry, &rx)
