@@ -106,8 +106,23 @@ fn eval_writes_metrics_and_a_table() {
         summary.ends_with("LPIPS n/a (no weights: pass --lpips-weights)"),
         "{summary}"
     );
+    assert!(summary.contains("depth vs ground truth"), "{summary}");
     assert!(m.psnr.is_finite() && m.psnr > 10.0, "PSNR {}", m.psnr);
     assert!(m.ssim > 0.0 && m.ssim <= 1.0);
+    // the synthetic scene knows its depth: every test view reports its error
+    let e = m
+        .depth_error
+        .expect("synthetic runs report the depth error");
+    assert!(
+        e.mean_abs.is_finite() && e.mean_abs >= e.mean_signed.abs(),
+        "{e:?}"
+    );
+    assert!(
+        e.mean_abs < 1.0,
+        "depth off by {} after {ITERS} steps",
+        e.mean_abs
+    );
+    assert!(m.images.iter().all(|i| i.depth_error.is_some()));
     let mean = m.images.iter().map(|i| i.psnr).sum::<f64>() / 3.0;
     assert!((mean - m.psnr).abs() < 1e-9);
     let back = gsd::eval::read_metrics(dir).unwrap();

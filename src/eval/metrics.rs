@@ -24,6 +24,17 @@ pub struct ImageMetrics {
     pub ssim: f64,
     /// null unless evaluated with LPIPS weights.
     pub lpips: Option<f64>,
+    /// Synthetic scene only (its depth is known): mean |rendered − true| camera depth and the
+    /// mean signed error (negative = closer than the truth), over pixels the truth covers and
+    /// the render covers with alpha > 0.5; rendered depth is Σwz/α.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_error: Option<DepthError>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DepthError {
+    pub mean_abs: f64,
+    pub mean_signed: f64,
 }
 
 /// Contents of `metrics.json`.
@@ -44,6 +55,9 @@ pub struct Metrics {
     /// The LPIPS trunk ("alex", "vgg") when `lpips` is set.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lpips_net: Option<String>,
+    /// Mean of the images' depth errors (synthetic scene only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_error: Option<DepthError>,
     pub images: Vec<ImageMetrics>,
 }
 
@@ -81,6 +95,15 @@ pub fn evaluate_run_with(gpu: &Gpu, dir: &Path, lpips: Option<&LpipsScorer>) -> 
         let frame = rast.forward(gpu, &gs, &cam, &settings)?;
         let px = (cam.width * cam.height) as usize;
         let rgba: Vec<f32> = gpu.read(&frame.img, 4 * px);
+        let depth_error = match scene.format {
+            SceneFormat::Synthetic => {
+                let seed = crate::scene::synthetic_seed(&run.scene)?;
+                let truth = crate::scene::synthetic::render_depth(gpu, seed, &cam)?;
+                let wz: Vec<f32> = gpu.read(&frame.depth, px);
+                depth_error_of(&rgba, &wz, &truth)
+            }
+            _ => None,
+        };
         let mut pred: Vec<f32> = rgba
             .chunks_exact(4)
             .flat_map(|p| [p[0], p[1], p[2]])
@@ -106,6 +129,7 @@ pub fn evaluate_run_with(gpu: &Gpu, dir: &Path, lpips: Option<&LpipsScorer>) -> 
                 .map(|l| l.score(&pred, &gt, w as usize, h as usize))
                 .transpose()
                 .with_context(|| format!("LPIPS of {}", view.name))?,
+            depth_error,
         });
     }
     let n = images.len() as f64;
@@ -121,10 +145,39 @@ pub fn evaluate_run_with(gpu: &Gpu, dir: &Path, lpips: Option<&LpipsScorer>) -> 
         ssim: images.iter().map(|m| m.ssim).sum::<f64>() / n,
         lpips: lpips.map(|_| images.iter().filter_map(|m| m.lpips).sum::<f64>() / n),
         lpips_net: lpips.map(|l| l.net().name().to_string()),
+        depth_error: mean_depth_error(&images),
         images,
     };
     write_json(&dir.join("metrics.json"), &metrics)?;
     Ok(metrics)
+}
+
+/// [`ImageMetrics::depth_error`] of one render (`rgba`, `wz` = Σwz) against `truth` (0 = empty).
+fn depth_error_of(rgba: &[f32], wz: &[f32], truth: &[f32]) -> Option<DepthError> {
+    let (mut abs, mut signed, mut n) = (0.0f64, 0.0f64, 0usize);
+    for ((p, &z), &t) in rgba.chunks_exact(4).zip(wz).zip(truth) {
+        if t > 0.0 && p[3] > 0.5 {
+            let d = (z / p[3] - t) as f64;
+            abs += d.abs();
+            signed += d;
+            n += 1;
+        }
+    }
+    (n > 0).then(|| DepthError {
+        mean_abs: abs / n as f64,
+        mean_signed: signed / n as f64,
+    })
+}
+
+fn mean_depth_error(images: &[ImageMetrics]) -> Option<DepthError> {
+    let es: Vec<DepthError> = images.iter().filter_map(|m| m.depth_error).collect();
+    (!es.is_empty()).then(|| {
+        let n = es.len() as f64;
+        DepthError {
+            mean_abs: es.iter().map(|e| e.mean_abs).sum::<f64>() / n,
+            mean_signed: es.iter().map(|e| e.mean_signed).sum::<f64>() / n,
+        }
+    })
 }
 
 /// Black background where the mask is 0 (DTU's masked metrics).
@@ -167,6 +220,13 @@ pub fn summary(m: &Metrics) -> String {
         m.ssim,
         lp(m.lpips)
     );
+    if let Some(e) = m.depth_error {
+        let _ = write!(
+            s,
+            "\ndepth vs ground truth: mean |error| {:.4}, mean signed {:+.4}",
+            e.mean_abs, e.mean_signed
+        );
+    }
     match (&m.lpips, &m.lpips_net) {
         (Some(_), Some(net)) => {
             let _ = write!(s, " (LPIPS v0.1 {net})");
@@ -176,4 +236,26 @@ pub fn summary(m: &Metrics) -> String {
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::depth_error_of;
+
+    #[test]
+    fn depth_error_normalises_by_alpha_and_skips_uncovered_pixels() {
+        // pixel 0: alpha 0.8, Σwz 3.2 → z 4.0 vs 5.0 (−1); pixel 1: z 6.0 vs 5.0 (+1);
+        // pixel 2: alpha 0.4 (skipped); pixel 3: truth empty (skipped)
+        let rgba = [
+            0.0, 0.0, 0.0, 0.8, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let wz = [3.2, 6.0, 2.0, 9.0];
+        let truth = [5.0, 5.0, 5.0, 0.0];
+        let e = depth_error_of(&rgba, &wz, &truth).unwrap();
+        assert!(
+            (e.mean_abs - 1.0).abs() < 1e-6 && e.mean_signed.abs() < 1e-6,
+            "{e:?}"
+        );
+        assert!(depth_error_of(&rgba, &wz, &[0.0; 4]).is_none());
+    }
 }
