@@ -1,6 +1,7 @@
-//! The `config.json` of the real checkpoints gsd uses, verbatim in the fields our configs
-//! read, so benchmarks (and anyone without the files) can build the real-size networks with
-//! [`Weights::random`](super::Weights::random) weights.
+//! Configs of the real checkpoints gsd uses, in their `config.json` form, so benchmarks (and
+//! anyone without the files) can build the real-size networks with
+//! [`Weights::random`](super::Weights::random) weights. A real checkpoint's own config.json
+//! always wins when it is present.
 
 /// facebook/dino-vits16 (ViT-S/16, 21.7 M parameters).
 pub const DINO_VITS16: &str = r#"{
@@ -23,7 +24,8 @@ pub const DINO_VITS16: &str = r#"{
 }"#;
 
 /// Intel/dpt-hybrid-midas (BiT-R50 stem + ViT-B/16, 123 M parameters): the depth prior FSGS
-/// uses. BiT stages as transformers' DPTConfig builds them for `is_hybrid`.
+/// uses. Written from transformers' DPTConfig defaults for `is_hybrid` (BiT stages included)
+/// and the model's published sizes; not compared with the Hub file (not available here).
 pub const DPT_HYBRID_MIDAS: &str = r#"{
   "architectures": ["DPTForDepthEstimation"],
   "add_projection": false,
