@@ -69,6 +69,14 @@ fn conv_params(
 }
 
 impl Ctx {
+    /// y [N, C, H, W] + bias [C] per channel (y itself without a bias).
+    fn add_channel_bias(&self, y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        match bias {
+            Some(b) => self.add(&y, &self.reshape(b, &[b.numel(), 1, 1])?),
+            None => Ok(y),
+        }
+    }
+
     fn im2col_raw(
         &self,
         x: &Tensor,
@@ -234,13 +242,7 @@ impl Ctx {
         let col = self.matmul_t(&wm, &xr, true, false)?;
         let col = self.reshape(&col, &[n, cout * kh * kw, h * w])?;
         let y = self.col2im(&col, &[n, cout, oh, ow], (kh, kw), (h, w), p)?;
-        match bias {
-            Some(b) => {
-                let b = self.reshape(b, &[cout, 1, 1])?;
-                self.add(&y, &b)
-            }
-            None => Ok(y),
-        }
+        self.add_channel_bias(y, bias)
     }
 
     /// 2-D convolution: x `[N, C, H, W]`, weight `[OC, C/groups, KH, KW]`, bias `[OC]`.
@@ -361,12 +363,6 @@ impl Ctx {
         let wm = self.reshape(weight, &[g, oc / g, cg * kh * kw])?;
         let y = self.matmul(&wm, &col)?;
         let y = self.reshape(&y, &[n, oc, oh, ow])?;
-        match bias {
-            Some(b) => {
-                let b = self.reshape(b, &[oc, 1, 1])?;
-                self.add(&y, &b)
-            }
-            None => Ok(y),
-        }
+        self.add_channel_bias(y, bias)
     }
 }
