@@ -1,9 +1,11 @@
 //! Diagnostic: process memory while a loop creates and drops (a) storage buffers, (b) bind
-//! groups, and (c) renders the synthetic scene's ground truth. On Mesa lavapipe (22.3, wgpu
-//! 30.0.2) (a) stays flat while (b) grows by ~3.6 KB per bind group and (c) by ~0.3 MB per
-//! render, although every set is freed (wgpu-hal reuses its descriptor pools): the memory is
-//! kept below wgpu. Training creates ~100 bind groups per step, hence the slow RSS growth of
-//! long runs on lavapipe. Run: `cargo run --release --example bind_group_rss [buffers|bind_groups|render]`.
+//! groups (each with a fresh storage and uniform buffer), (c) dispatches with one fixed bind
+//! group, and (d) renders of the synthetic scene's ground truth; every round ends with a
+//! submit and a wait. On Mesa lavapipe (22.3, wgpu 30.0.2) (a), (b) and (c) stay flat while (d)
+//! grows by ~0.3 MB per render. valgrind's massif puts that memory inside the driver, allocated
+//! on lavapipe's queue thread, not in wgpu. (Without a submit, `queue.write_buffer` staging
+//! memory piles up until the next submit, which once made (b) look like the culprit.)
+//! Run: `cargo run --release --example bind_group_rss [buffers|bind_groups|dispatch|render]`.
 
 use gsd::gpu::Gpu;
 use gsd::render::raster::{GpuSplats, Rasterizer};
@@ -35,6 +37,8 @@ fn main() -> anyhow::Result<()> {
     let splats = GpuSplats::upload(&gpu, &gsd::scene::synthetic::ground_truth(0))?;
     let cam = gsd::scene::synthetic::cameras()[0];
     let rast = Rasterizer::new(&gpu);
+    let fixed_b = gpu.buffer("x", 80_000);
+    let fixed_u = gpu.uniform("u", &[0u32; 4]);
     let start = rss_mib();
     let rounds = 1000;
     for i in 1..=rounds {
@@ -54,9 +58,22 @@ fn main() -> anyhow::Result<()> {
                     ));
                 }
             }
+            "dispatch" => {
+                let mut enc = gpu.device.create_command_encoder(&Default::default());
+                for _ in 0..50 {
+                    let res = [
+                        (0, fixed_u.as_entire_binding()),
+                        (1, fixed_b.as_entire_binding()),
+                    ];
+                    gsd::gpu::dispatch(&gpu, &mut enc, &probe, &res, 4);
+                }
+                gpu.queue.submit([enc.finish()]);
+            }
             "render" => drop(rast.forward(&gpu, &splats, &cam, &RenderSettings::default())?),
-            m => anyhow::bail!("unknown mode {m:?} (buffers, bind_groups, render)"),
+            m => anyhow::bail!("unknown mode {m:?} (buffers, bind_groups, dispatch, render)"),
         }
+        // staging memory of write_buffer is released only after a submit
+        gpu.queue.submit([]);
         gpu.wait();
         if i % 250 == 0 {
             eprintln!("{mode} round {i}: RSS {} MiB", rss_mib());
