@@ -323,6 +323,43 @@ fn random_set(n: usize, rng: &mut Rng) -> (Splats, Vec<f32>) {
     (s, stats)
 }
 
+/// Revised densification: split children get opacity 1 − √(1 − α) (so two of them stacked
+/// composite to α); every other output, and everything else of a child, is as without it.
+#[test]
+fn revised_opacity_applies_to_split_children_only() {
+    let gpu = gpu();
+    let mut rng = Rng::new(11);
+    let gs = handmade();
+    let s = splats_of(&gs, 1, &mut rng);
+    let (m, v) = (moments_like(&s, &mut rng), moments_like(&s, &mut rng));
+    let base = DensifyConfig::default();
+    let cfg = DensifyConfig {
+        revised_opacity: true,
+        ..base
+    };
+    let plain = run(&gpu, &s, &m, &v, &stats_of(&gs), &base, 1);
+    let o = run(&gpu, &s, &m, &v, &stats_of(&gs), &cfg, 1);
+    let (map, _) = reference(&s, &stats_of(&gs), &cfg);
+    assert!(map.iter().any(|&(_, r)| matches!(r, Role::Child(_))));
+    let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
+    for (j, &(p, role)) in map.iter().enumerate() {
+        let got = o.splats.opacities[j];
+        if let Role::Child(_) = role {
+            let a = sigmoid(s.opacities[p] as f64);
+            let want = 1.0 - (1.0 - a).sqrt();
+            let b = sigmoid(got as f64);
+            assert!((b - want).abs() < 1e-6, "child {j}: {b} vs {want}");
+            // two children over each other composite to the parent's opacity
+            assert!((1.0 - (1.0 - b) * (1.0 - b) - a).abs() < 2e-6);
+        } else {
+            assert_eq!(got, s.opacities[p], "output {j}");
+        }
+    }
+    assert_eq!(o.splats.means, plain.splats.means);
+    assert_eq!(o.splats.log_scales, plain.splats.log_scales);
+    assert_eq!(o.splats.sh, plain.splats.sh);
+}
+
 #[test]
 fn random_set_matches_cpu_rule() {
     let gpu = gpu();

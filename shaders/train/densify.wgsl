@@ -28,7 +28,8 @@ struct Cfg {
     in_first: u32,
     out_first: u32,
     shift: u32,
-    _pad0: u32,
+    // split children's opacity 1 - sqrt(1 - a) (revised densification) instead of a
+    revised_opacity: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -195,6 +196,30 @@ fn gather(
         value = 0.0;
     }
     gout[C.shift + e] = value;
+}
+
+// Opacity logits; with C.revised_opacity split children get logit(1 - sqrt(1 - sigmoid(x))),
+// so that two children stacked along a ray composite to the parent's opacity.
+@compute @workgroup_size(256)
+fn gather_opacities(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let ol = linear_id(wid, nwg, lid);
+    if ol >= C.len {
+        return;
+    }
+    let o = C.out_first + ol;
+    var x = gin[src_of[o] - C.in_first];
+    if C.revised_opacity != 0u && role_of[o] >= CHILD {
+        // 1 - sqrt(1 - a) = 1 - sqrt(e^-x / (1 + e^-x)); logit(b) = log(b / (1 - b))
+        let a = 1.0 / (1.0 + exp(-x));
+        let keep = sqrt(max(1.0 - a, 0.0));
+        let b = clamp(1.0 - keep, 1e-7, 1.0 - 1e-7);
+        x = log(b / (1.0 - b));
+    }
+    gout[C.shift + ol] = x;
 }
 
 // Split children: log(scale / divisor), 3DGS's scaling_inverse_activation(scale / (0.8·N)).

@@ -36,6 +36,9 @@ pub struct DensifyConfig {
     pub split_samples: u32,
     /// Children's scales are the parent's divided by this (3DGS 0.8·N).
     pub split_scale_divisor: f32,
+    /// Split children get opacity 1 − √(1 − α) instead of the parent's α, so that two of them
+    /// stacked along a ray composite to α (Rota Bulò et al. 2024, gsplat's `revised_opacity`).
+    pub revised_opacity: bool,
 }
 
 impl Default for DensifyConfig {
@@ -47,6 +50,7 @@ impl Default for DensifyConfig {
             max_screen_size: Some(20.0),
             split_samples: 2,
             split_scale_divisor: 1.6,
+            revised_opacity: false,
         }
     }
 }
@@ -84,7 +88,8 @@ struct Cfg {
     in_first: u32,
     out_first: u32,
     shift: u32,
-    _pad: [u32; 3],
+    revised_opacity: u32,
+    _pad: [u32; 2],
 }
 
 impl Cfg {
@@ -101,6 +106,7 @@ impl Cfg {
             seed_lo: seed as u32,
             seed_hi: (seed >> 32) as u32,
             use_screen: cfg.max_screen_size.is_some() as u32,
+            revised_opacity: cfg.revised_opacity as u32,
             ..Default::default()
         }
     }
@@ -376,7 +382,7 @@ pub fn densify_and_prune(
         &[],
     );
     let quats = g.run(&mut enc, "gather", &splats.quats, 4, false, &[]);
-    let opacities = g.run(&mut enc, "gather", &splats.opacities, 1, false, &[]);
+    let opacities = g.run(&mut enc, "gather_opacities", &splats.opacities, 1, false, &[]);
     let sh = g.run(&mut enc, "gather", &splats.sh, k3, false, &[]);
     let m = g.moments(&mut enc, &adam.m, k3);
     let v = g.moments(&mut enc, &adam.v, k3);

@@ -255,6 +255,8 @@ pub struct DensifyConfig {
     pub max_screen_size: Option<f32>,
     pub split_samples: u32,
     pub split_scale_divisor: f32,
+    /// Split children get opacity 1 − √(1 − α), not α (revised densification; off in 3DGS).
+    pub revised_opacity: bool,
     /// Steps between opacity resets (0 = never).
     pub opacity_reset_interval: u32,
     pub opacity_reset_value: f32,
@@ -317,6 +319,7 @@ impl Default for DensifyConfig {
             max_screen_size: Some(20.0),
             split_samples: 2,
             split_scale_divisor: 1.6,
+            revised_opacity: false,
             opacity_reset_interval: 3000,
             opacity_reset_value: 0.01,
         }

@@ -521,6 +521,7 @@ impl<'g> Trainer<'g> {
                 max_screen_size: if past_reset { d.max_screen_size } else { None },
                 split_samples: d.split_samples,
                 split_scale_divisor: d.split_scale_divisor,
+                revised_opacity: d.revised_opacity,
             };
             // A seed per step keeps split sampling reproducible without extra state.
             let seed = self.cfg.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
