@@ -6,7 +6,7 @@ use crate::gpu::Gpu;
 use crate::loss::{psnr, ssim_skimage};
 use crate::render::raster::{GpuSplats, Rasterizer};
 use crate::render::RenderSettings;
-use crate::scene::SceneFormat;
+use crate::scene::{Scene, SceneFormat, View};
 use crate::train::trainer::{load_scene, read_run, read_run_splats, split, write_json};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -92,41 +92,30 @@ pub fn evaluate_run_with(gpu: &Gpu, dir: &Path, lpips: Option<&LpipsScorer>) -> 
     for &i in &split.test {
         let view = &scene.views[i];
         let cam = view.camera;
-        let frame = rast.forward(gpu, &gs, &cam, &settings)?;
-        let px = (cam.width * cam.height) as usize;
-        let rgba: Vec<f32> = gpu.read(&frame.img, 4 * px);
+        let r = render_test_view(gpu, &rast, &gs, view, &settings, masked)?;
+        let (pred, gt) = (&r.pred, &r.gt);
         let depth_error = match scene.format {
             SceneFormat::Synthetic => {
                 let seed = crate::scene::synthetic_seed(&run.scene)?;
                 let truth = crate::scene::synthetic::render_depth(gpu, seed, &cam)?;
-                let wz: Vec<f32> = gpu.read(&frame.depth, px);
-                depth_error_of(&rgba, &wz, &truth)
+                depth_error_of(&r.rgba, &r.wz, &truth)
             }
             _ => None,
         };
-        let mut pred: Vec<f32> = rgba
-            .chunks_exact(4)
-            .flat_map(|p| [p[0], p[1], p[2]])
-            .collect();
-        let mut gt = view.image.clone();
-        if let (true, Some(mask)) = (masked, &view.mask) {
-            apply_mask(&mut pred, mask);
-            apply_mask(&mut gt, mask);
-        }
         let stem = Path::new(&view.name)
             .file_stem()
             .map(|s| s.to_string_lossy().to_string())
             .unwrap_or_else(|| format!("view{i}"));
         let (w, h) = (cam.width, cam.height);
-        crate::render::image::save_rgb(&out_dir.join(format!("{stem}_pred.png")), &pred, w, h, 3)?;
-        crate::render::image::save_rgb(&out_dir.join(format!("{stem}_gt.png")), &gt, w, h, 3)?;
+        crate::render::image::save_rgb(&out_dir.join(format!("{stem}_pred.png")), pred, w, h, 3)?;
+        crate::render::image::save_rgb(&out_dir.join(format!("{stem}_gt.png")), gt, w, h, 3)?;
         images.push(ImageMetrics {
             view: i,
             name: view.name.clone(),
-            psnr: psnr(&pred, &gt),
-            ssim: ssim_skimage(&pred, &gt, w as usize, h as usize, 3),
+            psnr: psnr(pred, gt),
+            ssim: ssim_skimage(pred, gt, w as usize, h as usize, 3),
             lpips: lpips
-                .map(|l| l.score(&pred, &gt, w as usize, h as usize))
+                .map(|l| l.score(pred, gt, w as usize, h as usize))
                 .transpose()
                 .with_context(|| format!("LPIPS of {}", view.name))?,
             depth_error,
@@ -178,6 +167,62 @@ fn mean_depth_error(images: &[ImageMetrics]) -> Option<DepthError> {
             mean_signed: es.iter().map(|e| e.mean_signed).sum::<f64>() / n,
         }
     })
+}
+
+/// One test view rendered for evaluation: RGB prediction and ground truth (both masked for
+/// DTU), the raw RGBA render and its Σwz depth.
+pub(crate) struct TestRender {
+    pub pred: Vec<f32>,
+    pub gt: Vec<f32>,
+    pub rgba: Vec<f32>,
+    pub wz: Vec<f32>,
+}
+
+pub(crate) fn render_test_view(
+    gpu: &Gpu,
+    rast: &Rasterizer,
+    gs: &GpuSplats,
+    view: &View,
+    settings: &RenderSettings,
+    masked: bool,
+) -> Result<TestRender> {
+    let cam = view.camera;
+    let frame = rast.forward(gpu, gs, &cam, settings)?;
+    let px = (cam.width * cam.height) as usize;
+    let rgba: Vec<f32> = gpu.read(&frame.img, 4 * px);
+    let wz: Vec<f32> = gpu.read(&frame.depth, px);
+    let mut pred: Vec<f32> = rgba
+        .chunks_exact(4)
+        .flat_map(|p| [p[0], p[1], p[2]])
+        .collect();
+    let mut gt = view.image.clone();
+    if let (true, Some(mask)) = (masked, &view.mask) {
+        apply_mask(&mut pred, mask);
+        apply_mask(&mut gt, mask);
+    }
+    Ok(TestRender { pred, gt, rgba, wz })
+}
+
+/// Mean PSNR and SSIM (the definitions of `gsd eval`) of `gs` over the `views` of `scene`.
+pub(crate) fn test_psnr_ssim(
+    gpu: &Gpu,
+    rast: &Rasterizer,
+    gs: &GpuSplats,
+    scene: &Scene,
+    views: &[usize],
+    settings: &RenderSettings,
+) -> Result<(f64, f64)> {
+    let masked = scene.format == SceneFormat::Dtu;
+    let (mut p, mut s) = (0.0, 0.0);
+    for &i in views {
+        let view = &scene.views[i];
+        let r = render_test_view(gpu, rast, gs, view, settings, masked)?;
+        let (w, h) = (view.camera.width as usize, view.camera.height as usize);
+        p += psnr(&r.pred, &r.gt);
+        s += ssim_skimage(&r.pred, &r.gt, w, h, 3);
+    }
+    let n = views.len().max(1) as f64;
+    Ok((p / n, s / n))
 }
 
 /// Black background where the mask is 0 (DTU's masked metrics).

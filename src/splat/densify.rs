@@ -382,7 +382,14 @@ pub fn densify_and_prune(
         &[],
     );
     let quats = g.run(&mut enc, "gather", &splats.quats, 4, false, &[]);
-    let opacities = g.run(&mut enc, "gather_opacities", &splats.opacities, 1, false, &[]);
+    let opacities = g.run(
+        &mut enc,
+        "gather_opacities",
+        &splats.opacities,
+        1,
+        false,
+        &[],
+    );
     let sh = g.run(&mut enc, "gather", &splats.sh, k3, false, &[]);
     let m = g.moments(&mut enc, &adam.m, k3);
     let v = g.moments(&mut enc, &adam.v, k3);

@@ -65,6 +65,9 @@ pub struct TrainConfig {
     pub log_every: u32,
     /// Steps between progress lines on stderr.
     pub progress_every: u32,
+    /// Steps between evaluations of the test views during training (0 = never): their mean
+    /// PSNR/SSIM (as `gsd eval` defines them) go into the JSONL log and the progress output.
+    pub test_every: u32,
     /// Steps between checkpoints (0 = only at the end); the end always gets one.
     pub checkpoint_every: u32,
     /// Depth correlation loss against monocular depth maps (off by default).
@@ -281,6 +284,7 @@ impl Default for TrainConfig {
             random_points: 10_000,
             log_every: 10,
             progress_every: 100,
+            test_every: 0,
             checkpoint_every: 0,
             depth: DepthConfig::default(),
             drop: DropConfig::default(),

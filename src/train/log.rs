@@ -26,6 +26,11 @@ pub struct LogRecord {
     /// DropGaussian's drop probability at this step, when dropping.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub drop_rate: Option<f32>,
+    /// Mean PSNR / SSIM over the test views after this step (`test_every`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test_psnr: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test_ssim: Option<f64>,
 }
 
 /// Appends records to `log.jsonl`.

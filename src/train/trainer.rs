@@ -348,6 +348,24 @@ impl<'g> Trainer<'g> {
         (it / every).min(self.cfg.sh_degree)
     }
 
+    /// Mean PSNR and SSIM of the current model over the split's test views, rendered as
+    /// `gsd eval` renders them (no DropGaussian, the configured background).
+    pub fn test_metrics(&self) -> Result<(f64, f64)> {
+        let settings = RenderSettings {
+            sh_degree: self.sh_degree(self.step),
+            background: self.cfg.background,
+            ..Default::default()
+        };
+        crate::eval::metrics::test_psnr_ssim(
+            self.gpu,
+            &self.rast,
+            &self.splats,
+            &self.scene,
+            &self.split.test,
+            &settings,
+        )
+    }
+
     fn learning_rates(&self, it: u32) -> LearningRates {
         let l = &self.cfg.lr;
         LearningRates {
@@ -495,6 +513,8 @@ impl<'g> Trainer<'g> {
                 elapsed_s: 0.0,
                 depth_loss: depth.map(|d| d.loss / self.cfg.depth.weight),
                 drop_rate: (drop_rate > 0.0).then_some(drop_rate),
+                test_psnr: None,
+                test_ssim: None,
             })
         } else {
             None
@@ -666,11 +686,20 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
     while trainer.step < end {
         let it = trainer.step + 1;
         let cfg = &trainer.cfg;
-        let log_now = every(it, cfg.log_every) || it == end;
+        let test_now = every(it, cfg.test_every) && !trainer.split.test.is_empty();
+        let log_now = every(it, cfg.log_every) || it == end || test_now;
         let progress_now =
             !matches!(progress, Progress::Quiet) && (every(it, cfg.progress_every) || it == end);
         if let Some(mut r) = trainer.step(log_now || progress_now)? {
             r.elapsed_s = start.elapsed().as_secs_f64();
+            if test_now {
+                let (p, s) = trainer.test_metrics()?;
+                (r.test_psnr, r.test_ssim) = (Some(p), Some(s));
+                progress.note(&format!(
+                    "test views at step {it}: PSNR {p:.3} SSIM {s:.4} ({} Gaussians)",
+                    r.gaussians
+                ));
+            }
             if log_now {
                 jsonl.write(&r)?;
                 records.push(r.clone());

@@ -1,0 +1,72 @@
+//! `test_every`: test-view PSNR/SSIM logged during training are those `gsd eval` reports for
+//! the same step, and measuring them leaves the run bit-identical.
+
+use gsd::gpu::Gpu;
+use gsd::train::checkpoint::{self, RunInfo};
+use gsd::train::config::TrainConfig;
+use gsd::train::trainer::{self, TrainOptions};
+use std::path::Path;
+
+const ITERS: u32 = 40;
+
+fn train(gpu: &Gpu, dir: &Path, test_every: u32) {
+    let mut config = TrainConfig::preset("synthetic").unwrap();
+    config.iters = ITERS;
+    config.log_every = 25;
+    config.sh_increase_every = 10;
+    config.densify.from = 5;
+    config.densify.interval = 10;
+    config.test_every = test_every;
+    let opts = TrainOptions {
+        run: RunInfo {
+            scene: "synthetic".into(),
+            views: "3".into(),
+        },
+        config,
+        out: dir.to_path_buf(),
+        resume: false,
+        iters: Some(ITERS),
+        stop_after: None,
+        quiet: true,
+    };
+    trainer::train(gpu, &opts).unwrap();
+}
+
+#[test]
+fn logged_test_metrics_match_eval_and_change_nothing() {
+    let gpu = Gpu::new(None).unwrap();
+    let base = std::env::temp_dir().join(format!("gsd_test_every_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (a, b) = (base.join("plain"), base.join("tested"));
+    train(&gpu, &a, 0);
+    train(&gpu, &b, 20);
+    let ca = checkpoint::load(&checkpoint::checkpoint_path(&a, ITERS)).unwrap();
+    let cb = checkpoint::load(&checkpoint::checkpoint_path(&b, ITERS)).unwrap();
+    assert_eq!(
+        ca.splats, cb.splats,
+        "measuring the test views changed the run"
+    );
+    assert_eq!(ca.rng_state, cb.rng_state);
+
+    let log_a = gsd::train::log::read_log(&a.join("log.jsonl")).unwrap();
+    assert!(log_a.iter().all(|r| r.test_psnr.is_none()));
+    let log_b = gsd::train::log::read_log(&b.join("log.jsonl")).unwrap();
+    let tested: Vec<u32> = log_b
+        .iter()
+        .filter(|r| r.test_psnr.is_some())
+        .map(|r| r.step)
+        .collect();
+    // test steps are logged even off the log_every grid (25)
+    assert_eq!(tested, vec![20, 40]);
+    let last = log_b.iter().find(|r| r.step == ITERS).unwrap();
+    let m = gsd::eval::metrics::evaluate_run(&gpu, &b).unwrap();
+    assert_eq!(m.step, ITERS);
+    assert!(
+        (last.test_psnr.unwrap() - m.psnr).abs() < 1e-9,
+        "{last:?} vs {}",
+        m.psnr
+    );
+    assert!((last.test_ssim.unwrap() - m.ssim).abs() < 1e-9);
+    assert!(m.psnr > 10.0 && m.psnr.is_finite());
+    let _ = std::fs::remove_dir_all(&base);
+}
