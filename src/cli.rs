@@ -186,6 +186,10 @@ pub struct EvalArgs {
     pub run: Option<PathBuf>,
     /// Several run folders: evaluated where metrics.json is missing, then one table.
     pub runs: Vec<PathBuf>,
+    /// Evaluate the checkpoint of this step (ckpt_STEP) instead of the latest: renders go to
+    /// RUN/eval_STEP/, metrics to RUN/metrics_STEP.json.
+    #[arg(long)]
+    pub step: Option<u32>,
     /// Re-evaluate runs that already have metrics.json.
     #[arg(long)]
     pub force: bool,

@@ -1,5 +1,6 @@
 //! `test_every`: test-view PSNR/SSIM logged during training are those `gsd eval` reports for
-//! the same step, and measuring them leaves the run bit-identical.
+//! the same step (`--step` for an earlier checkpoint), and measuring them leaves the run
+//! bit-identical.
 
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
@@ -17,6 +18,7 @@ fn train(gpu: &Gpu, dir: &Path, test_every: u32) {
     config.densify.from = 5;
     config.densify.interval = 10;
     config.test_every = test_every;
+    config.checkpoint_every = 20;
     let opts = TrainOptions {
         run: RunInfo {
             scene: "synthetic".into(),
@@ -68,5 +70,18 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
     );
     assert!((last.test_ssim.unwrap() - m.ssim).abs() < 1e-9);
     assert!(m.psnr > 10.0 && m.psnr.is_finite());
+
+    // `gsd eval --step 20` evaluates that checkpoint, beside the latest one's results
+    let mid = log_b.iter().find(|r| r.step == 20).unwrap();
+    let m20 = gsd::eval::evaluate_run_with(&gpu, &b, None, Some(20)).unwrap();
+    assert_eq!(m20.step, 20);
+    assert!((mid.test_psnr.unwrap() - m20.psnr).abs() < 1e-9);
+    assert!(b.join("metrics_000020.json").is_file() && b.join("eval_000020").is_dir());
+    assert_eq!(gsd::eval::read_metrics(&b).unwrap().step, ITERS);
+    let err = gsd::eval::evaluate_run_with(&gpu, &b, None, Some(30)).unwrap_err();
+    assert!(
+        format!("{err:#}").contains("no checkpoint of step 30"),
+        "{err:#}"
+    );
     let _ = std::fs::remove_dir_all(&base);
 }

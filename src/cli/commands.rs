@@ -175,7 +175,8 @@ pub fn eval(adapter: Option<&str>, a: &EvalArgs) -> Result<()> {
     let mut lpips = None;
     let mut all = Vec::new();
     for d in &dirs {
-        let reuse = dirs.len() > 1 && !a.force && d.join("metrics.json").exists();
+        let reuse =
+            dirs.len() > 1 && !a.force && a.step.is_none() && d.join("metrics.json").exists();
         let old = if reuse {
             Some(eval::read_metrics(d)?)
         } else {
@@ -192,7 +193,7 @@ pub fn eval(adapter: Option<&str>, a: &EvalArgs) -> Result<()> {
                 if let (Some(w), None) = (&a.lpips_weights, &lpips) {
                     lpips = Some(eval::LpipsScorer::new(g.clone(), a.lpips.into(), w)?);
                 }
-                let m = eval::evaluate_run_with(&g, d, lpips.as_ref())?;
+                let m = eval::evaluate_run_with(&g, d, lpips.as_ref(), a.step)?;
                 println!("{}:", d.display());
                 println!("{}", eval::metrics::summary(&m));
                 m

@@ -63,13 +63,32 @@ pub struct Metrics {
 
 /// Evaluates the run in `dir`; renders go to `dir/eval/`, metrics to `dir/metrics.json`.
 pub fn evaluate_run(gpu: &Gpu, dir: &Path) -> Result<Metrics> {
-    evaluate_run_with(gpu, dir, None)
+    evaluate_run_with(gpu, dir, None, None)
 }
 
-/// [`evaluate_run`], with LPIPS per image when `lpips` is given.
-pub fn evaluate_run_with(gpu: &Gpu, dir: &Path, lpips: Option<&LpipsScorer>) -> Result<Metrics> {
+/// [`evaluate_run`], with LPIPS per image when `lpips` is given, of the checkpoint of `step`
+/// when given (renders in `dir/eval_STEP/`, metrics in `dir/metrics_STEP.json`; the latest
+/// checkpoint's are `eval/` and `metrics.json`).
+pub fn evaluate_run_with(
+    gpu: &Gpu,
+    dir: &Path,
+    lpips: Option<&LpipsScorer>,
+    step: Option<u32>,
+) -> Result<Metrics> {
     let (run, cfg) = read_run(dir)?;
-    let (ckpt, ckpt_path) = read_run_splats(dir)?;
+    let (ckpt, ckpt_path) = match step {
+        None => read_run_splats(dir)?,
+        Some(s) => {
+            let p = crate::train::checkpoint::checkpoint_path(dir, s);
+            anyhow::ensure!(
+                p.is_file(),
+                "{}: no checkpoint of step {s} ({} is missing)",
+                dir.display(),
+                p.display()
+            );
+            (crate::train::checkpoint::load(&p)?, p)
+        }
+    };
     let scene = load_scene(gpu, &run, &cfg)?;
     let split = split(&scene, &run)?;
     anyhow::ensure!(
@@ -87,7 +106,13 @@ pub fn evaluate_run_with(gpu: &Gpu, dir: &Path, lpips: Option<&LpipsScorer>) -> 
         ..Default::default()
     };
     let masked = scene.format == SceneFormat::Dtu;
-    let out_dir = dir.join("eval");
+    let (out_dir, metrics_path) = match step {
+        None => (dir.join("eval"), dir.join("metrics.json")),
+        Some(s) => (
+            dir.join(format!("eval_{s:06}")),
+            dir.join(format!("metrics_{s:06}.json")),
+        ),
+    };
     let mut images = Vec::new();
     for &i in &split.test {
         let view = &scene.views[i];
@@ -137,7 +162,7 @@ pub fn evaluate_run_with(gpu: &Gpu, dir: &Path, lpips: Option<&LpipsScorer>) -> 
         depth_error: mean_depth_error(&images),
         images,
     };
-    write_json(&dir.join("metrics.json"), &metrics)?;
+    write_json(&metrics_path, &metrics)?;
     Ok(metrics)
 }
 
