@@ -126,8 +126,8 @@ pub struct TrainArgs {
     /// --prior (`DATASET_fewshot` for none, where there is one).
     #[arg(long)]
     pub config: Option<String>,
-    /// Prior: none = the best prior-free combination (DropGaussian + opacity decay, the
-    /// dataset's `_fewshot` preset); gsd = guidance score distillation (not implemented yet).
+    /// Prior: none = the best prior-free combination (DropGaussian + opacity decay, and for
+    /// LLFF no opacity reset: the dataset's `_fewshot` preset); gsd = guidance score distillation (not implemented yet).
     #[arg(long, value_enum, default_value_t = Prior::None)]
     pub prior: Prior,
     /// Monocular depth maps for the depth loss (paper Eq. 13-14): a folder with one STEM.npy

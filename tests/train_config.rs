@@ -35,7 +35,17 @@ fn fewshot_presets_are_their_dataset_preset_plus_the_regularisers() {
     for dataset in ["llff", "mip360", "dtu"] {
         let base = TrainConfig::preset(dataset).unwrap();
         let mut few = TrainConfig::preset(&format!("{dataset}_fewshot")).unwrap();
-        assert_eq!(few.method, "3DGS + DropGaussian + opacity decay");
+        // measured on fern (see config::PRESETS): LLFF few-shot runs go without the reset
+        if dataset == "llff" {
+            assert_eq!(few.densify.opacity_reset_interval, 0);
+            assert_eq!(
+                few.method,
+                "3DGS + DropGaussian + opacity decay, no opacity reset"
+            );
+            few.densify.opacity_reset_interval = base.densify.opacity_reset_interval;
+        } else {
+            assert_eq!(few.method, "3DGS + DropGaussian + opacity decay");
+        }
         assert_eq!(few.drop.rate, 0.1);
         assert_eq!(few.drop.schedule, DropSchedule::Linear);
         assert_eq!(few.opacity_decay.factor, 0.995);

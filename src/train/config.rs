@@ -10,7 +10,10 @@ use std::path::Path;
 /// The presets in `configs/`: one per dataset (3DGS with an FSGS-like schedule), and
 /// `DATASET_fewshot`: the same values plus every prior-free regulariser (DropGaussian, opacity
 /// decay; the depth loss's weight exposed, 0 until `--mono-depth` gives maps), the default of
-/// `gsd train --prior none`.
+/// `gsd train --prior none`. `llff_fewshot` also drops 3DGS's opacity reset: on 3-view fern the
+/// size pruning that follows the step-3000 reset deletes a third of the Gaussians (those wider
+/// than 0.1·extent, which few-shot models use for the background) and the run never recovers
+/// (test PSNR 20.5 → 5.5 dB at the reset, 16.8 at 10k; 20.9 at 5.5k without the reset).
 pub const PRESETS: [(&str, &str); 8] = [
     ("llff", include_str!("../../configs/llff.json")),
     ("mip360", include_str!("../../configs/mip360.json")),
