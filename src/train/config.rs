@@ -57,6 +57,11 @@ pub struct TrainConfig {
     pub sh_increase_every: u32,
     /// Weight λ of (1 − SSIM) in (1 − λ)·L1 + λ·(1 − SSIM).
     pub ssim_lambda: f32,
+    /// Multiplies the camera extent wherever 3DGS uses it (position lr, the clone/split size
+    /// limit, world-size pruning, binocular shift), as gsplat's `global_scale`. For rigs whose
+    /// cameras span far less than the scene depth (forward-facing), the camera extent
+    /// understates the scene's size.
+    pub extent_scale: f32,
     pub lr: LrConfig,
     pub densify: DensifyConfig,
     /// Initial points: "auto" (the scene's own points for the synthetic scene, else the
@@ -324,6 +329,7 @@ impl Default for TrainConfig {
             sh_degree: 3,
             sh_increase_every: 1000,
             ssim_lambda: 0.2,
+            extent_scale: 1.0,
             lr: LrConfig::default(),
             densify: DensifyConfig::default(),
             init: "auto".into(),
@@ -442,6 +448,11 @@ impl TrainConfig {
             (0.0..=1.0).contains(&self.ssim_lambda),
             "ssim_lambda {} is not in [0, 1]",
             self.ssim_lambda
+        );
+        anyhow::ensure!(
+            self.extent_scale.is_finite() && self.extent_scale > 0.0,
+            "extent_scale {} must be positive",
+            self.extent_scale
         );
         anyhow::ensure!(
             self.densify.interval > 0,

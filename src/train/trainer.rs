@@ -274,7 +274,7 @@ impl<'g> Trainer<'g> {
         queue: Vec<usize>,
     ) -> Result<Self> {
         anyhow::ensure!(!split.train.is_empty(), "the split has no train views");
-        let extent = scene::camera_extent(&scene, &split.train).max(1e-6);
+        let extent = (scene::camera_extent(&scene, &split.train) * cfg.extent_scale).max(1e-6);
         let targets = split
             .train
             .iter()
