@@ -51,3 +51,85 @@ fn ground_truth_depth_is_within_bounds() {
     // Objects in front of the backdrop (z = 5) show as nearer depth somewhere.
     assert!(hit.iter().any(|&z| z < 4.0));
 }
+
+#[test]
+fn extent_scale_multiplies_the_camera_extent() {
+    use gsd::train::checkpoint::RunInfo;
+    use gsd::train::config::TrainConfig;
+    use gsd::train::trainer::{self, Trainer};
+    let gpu = Gpu::new(None).unwrap();
+    let run = RunInfo {
+        scene: "synthetic".into(),
+        views: "3".into(),
+    };
+    let extent = |scale: f32| {
+        let mut cfg = TrainConfig::preset("synthetic").unwrap();
+        cfg.extent_scale = scale;
+        let scene = trainer::load_scene(&gpu, &run, &cfg).unwrap();
+        let split = trainer::split(&scene, &run).unwrap();
+        let cams = scene::camera_extent(&scene, &split.train);
+        (Trainer::new(&gpu, scene, split, cfg).unwrap().extent, cams)
+    };
+    let (one, cams) = extent(1.0);
+    assert_eq!(one, cams);
+    let (three, _) = extent(3.0);
+    assert!(
+        (three - 3.0 * cams).abs() <= 1e-6 * cams,
+        "{three} vs 3 × {cams}"
+    );
+    let mut bad = TrainConfig::preset("synthetic").unwrap();
+    for v in [0.0, -1.0, f32::NAN] {
+        bad.extent_scale = v;
+        let e = format!("{:#}", bad.validate().unwrap_err());
+        assert!(e.contains("extent_scale"), "{v}: {e}");
+    }
+}
+
+/// RGBA renders of every rig view of `splats`, as the scene renders its ground truth.
+fn rig_renders(gpu: &Gpu, splats: &gsd::splat::Splats) -> Vec<Vec<f32>> {
+    use gsd::render::raster::{GpuSplats, Rasterizer};
+    let rast = Rasterizer::new(gpu);
+    let gs = GpuSplats::upload(gpu, splats).unwrap();
+    let settings = gsd::render::RenderSettings {
+        sh_degree: 0,
+        ..Default::default()
+    };
+    synthetic::cameras()
+        .iter()
+        .map(|cam| {
+            let frame = rast.forward(gpu, &gs, cam, &settings).unwrap();
+            gpu.read(&frame.img, 4 * (cam.width * cam.height) as usize)
+        })
+        .collect()
+}
+
+/// PSNR over the RGB channels of two RGBA images.
+fn psnr_rgb(a: &[f32], b: &[f32]) -> f64 {
+    let se: f64 = a
+        .chunks_exact(4)
+        .zip(b.chunks_exact(4))
+        .flat_map(|(p, q)| (0..3).map(move |k| ((p[k] - q[k]) as f64).powi(2)))
+        .sum();
+    -10.0 * (se / (a.len() / 4 * 3) as f64).log10()
+}
+
+/// The ground truth must be recoverable: a model a hair away from it renders nearly the same
+/// images. A flat, overlapping backdrop failed this (28 dB in the central views: its colour at
+/// cell edges was decided by the sort order of coplanar splats, which follows the camera).
+#[test]
+fn ground_truth_is_robust_to_tiny_depth_changes() {
+    let gpu = Gpu::new(None).unwrap();
+    let gt = synthetic::ground_truth(0);
+    let mut moved = gt.clone();
+    let mut rng = gsd::rng::Rng::new(7);
+    for i in 0..synthetic::BACKDROP_GAUSSIANS {
+        moved.means[3 * i + 2] += 0.005 * (2.0 * rng.uniform() - 1.0);
+    }
+    let (want, got) = (rig_renders(&gpu, &gt), rig_renders(&gpu, &moved));
+    let psnr: Vec<f64> = want.iter().zip(&got).map(|(a, b)| psnr_rgb(a, b)).collect();
+    println!("PSNR per rig view after ±0.005 in depth: {psnr:.1?}");
+    assert_eq!(psnr.len(), synthetic::COLS * synthetic::ROWS);
+    for (view, p) in psnr.iter().enumerate() {
+        assert!(*p > 45.0, "view {view}: {p:.1} dB");
+    }
+}

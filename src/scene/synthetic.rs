@@ -24,6 +24,10 @@ pub const BOUNDS: [f32; 2] = [2.0, 6.0];
 
 const SH_C0: f32 = 0.282_094_8;
 const OPACITY: f32 = 0.97;
+/// Depth step between light and dark backdrop cells (see [`backdrop`]).
+const RELIEF: f32 = 0.1;
+/// The backdrop's Gaussians come first in [`ground_truth`].
+pub const BACKDROP_GAUSSIANS: usize = 48 * 36;
 
 /// The rig's cameras, row by row (left to right, top to bottom).
 pub fn cameras() -> Vec<Camera> {
@@ -69,7 +73,14 @@ fn jitter(rng: &mut Rng, c: [f32; 3], amount: f32) -> [f32; 3] {
     c.map(|v| v + amount * (rng.uniform() - 0.5))
 }
 
-/// A checkerboard with a colour gradient at z = 5, filling every view.
+/// A checkerboard with a colour gradient at z = 5, filling every view. The light cells stand
+/// [`RELIEF`] behind the dark ones. A flat board made the ground truth unrecoverable: its
+/// neighbouring Gaussians overlap at opacity 0.97, so where two cells meet the colour is that of
+/// whichever splat sorts first, and on a plane seen almost head-on that order follows the
+/// camera's tilt, not the geometry. Moving the backdrop's means by ±0.005 in depth (a quarter of
+/// its own thickness) changed the central views to 28 dB, and trained models stopped at 29–30
+/// dB there even with the right depth. With the relief the cell edges sort by depth in every rig
+/// view (the test `ground_truth_is_robust_to_tiny_depth_changes`).
 fn backdrop(s: &mut Splats, rng: &mut Rng) {
     let (nx, ny) = (48usize, 36usize);
     let (hx, hy, z) = (3.6f32, 2.7f32, 5.0f32);
@@ -86,7 +97,8 @@ fn backdrop(s: &mut Splats, rng: &mut Rng) {
             } else {
                 [0.15 + 0.3 * u, 0.25, 0.45 - 0.3 * v]
             };
-            let m = [x + 0.1 * step * (rng.uniform() - 0.5), y, z];
+            let relief = if check { RELIEF } else { 0.0 };
+            let m = [x + 0.1 * step * (rng.uniform() - 0.5), y, z + relief];
             push(
                 s,
                 m,
