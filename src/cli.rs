@@ -190,6 +190,11 @@ pub struct EvalArgs {
     /// RUN/eval_STEP/, metrics to RUN/metrics_STEP.json.
     #[arg(long)]
     pub step: Option<u32>,
+    /// Evaluate the split's train views instead of its test views (how well the model fits
+    /// what it saw): renders go to RUN/eval_train/, metrics to RUN/metrics_train.json (with
+    /// --step: eval_train_STEP/, metrics_train_STEP.json). One run only.
+    #[arg(long)]
+    pub train_views: bool,
     /// Re-evaluate runs that already have metrics.json.
     #[arg(long)]
     pub force: bool,

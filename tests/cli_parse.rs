@@ -51,6 +51,15 @@ fn other_subcommands_parse() {
         vec!["gsd", "export", "--run", "r", "--ply", "o.ply"],
         vec!["gsd", "eval", "--run", "r"],
         vec!["gsd", "eval", "runs/a", "runs/b"],
+        vec![
+            "gsd",
+            "eval",
+            "--run",
+            "r",
+            "--train-views",
+            "--step",
+            "500",
+        ],
     ] {
         Cli::try_parse_from(&args).unwrap_or_else(|e| panic!("{args:?}: {e}"));
     }
@@ -80,6 +89,11 @@ fn bad_values_are_errors_not_panics() {
         run(&["gsd", "eval", "--run", "/no/run"]).unwrap_err()
     );
     assert!(e.contains("/no/run"), "{e}");
+    let e = format!(
+        "{:#}",
+        run(&["gsd", "eval", "--train-views", "runs/a", "runs/b"]).unwrap_err()
+    );
+    assert!(e.contains("--train-views evaluates one run"), "{e}");
     let e = format!(
         "{:#}",
         run(&["gsd", "info", "--scene", "synthetic:x"]).unwrap_err()

@@ -10,6 +10,10 @@ use std::path::Path;
 
 const ITERS: u32 = 40;
 
+fn at(step: Option<u32>, train_views: bool) -> gsd::eval::EvalTarget {
+    gsd::eval::EvalTarget { step, train_views }
+}
+
 fn train(gpu: &Gpu, dir: &Path, test_every: u32) {
     let mut config = TrainConfig::preset("synthetic").unwrap();
     config.iters = ITERS;
@@ -73,15 +77,39 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
 
     // `gsd eval --step 20` evaluates that checkpoint, beside the latest one's results
     let mid = log_b.iter().find(|r| r.step == 20).unwrap();
-    let m20 = gsd::eval::evaluate_run_with(&gpu, &b, None, Some(20)).unwrap();
+    let m20 = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(Some(20), false)).unwrap();
     assert_eq!(m20.step, 20);
     assert!((mid.test_psnr.unwrap() - m20.psnr).abs() < 1e-9);
     assert!(b.join("metrics_000020.json").is_file() && b.join("eval_000020").is_dir());
     assert_eq!(gsd::eval::read_metrics(&b).unwrap().step, ITERS);
-    let err = gsd::eval::evaluate_run_with(&gpu, &b, None, Some(30)).unwrap_err();
+    let err = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(Some(30), false)).unwrap_err();
     assert!(
         format!("{err:#}").contains("no checkpoint of step 30"),
         "{err:#}"
     );
+
+    // `--train-views`: the split's train views, in their own files, beside the test results
+    let run = RunInfo {
+        scene: "synthetic".into(),
+        views: "3".into(),
+    };
+    let scene = trainer::load_scene(&gpu, &run, &TrainConfig::preset("synthetic").unwrap());
+    let split = trainer::split(&scene.unwrap(), &run).unwrap();
+    let mt = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(None, true)).unwrap();
+    assert!(mt.train_views && !m.train_views);
+    let seen: Vec<usize> = mt.images.iter().map(|im| im.view).collect();
+    assert_eq!(seen, split.train);
+    assert!(seen.iter().all(|v| !split.test.contains(v)));
+    assert!(mt.psnr.is_finite() && mt.psnr > 10.0);
+    assert!(b.join("metrics_train.json").is_file() && b.join("eval_train").is_dir());
+    let stored = gsd::eval::read_metrics(&b).unwrap();
+    assert!(!stored.train_views && stored.images.len() == split.test.len());
+    assert!(
+        (stored.psnr - m.psnr).abs() < 1e-12,
+        "test results untouched"
+    );
+    let mt20 = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(Some(20), true)).unwrap();
+    assert_eq!((mt20.step, mt20.train_views), (20, true));
+    assert!(b.join("metrics_train_000020.json").is_file());
     let _ = std::fs::remove_dir_all(&base);
 }

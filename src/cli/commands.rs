@@ -171,6 +171,13 @@ pub fn eval(adapter: Option<&str>, a: &EvalArgs) -> Result<()> {
     if dirs.is_empty() {
         bail!("gsd eval: give --run DIR or one or more run folders");
     }
+    if a.train_views && dirs.len() > 1 {
+        bail!("gsd eval --train-views evaluates one run (--run DIR), not a table");
+    }
+    let target = eval::EvalTarget {
+        step: a.step,
+        train_views: a.train_views,
+    };
     let mut gpu: Option<Arc<Gpu>> = None;
     let mut lpips = None;
     let mut all = Vec::new();
@@ -193,7 +200,7 @@ pub fn eval(adapter: Option<&str>, a: &EvalArgs) -> Result<()> {
                 if let (Some(w), None) = (&a.lpips_weights, &lpips) {
                     lpips = Some(eval::LpipsScorer::new(g.clone(), a.lpips.into(), w)?);
                 }
-                let m = eval::evaluate_run_with(&g, d, lpips.as_ref(), a.step)?;
+                let m = eval::evaluate_run_with(&g, d, lpips.as_ref(), &target)?;
                 println!("{}:", d.display());
                 println!("{}", eval::metrics::summary(&m));
                 m

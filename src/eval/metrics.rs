@@ -58,25 +58,55 @@ pub struct Metrics {
     /// Mean of the images' depth errors (synthetic scene only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_error: Option<DepthError>,
+    /// The split's train views were evaluated instead of its test views (`--train-views`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub train_views: bool,
     pub images: Vec<ImageMetrics>,
 }
 
 /// Evaluates the run in `dir`; renders go to `dir/eval/`, metrics to `dir/metrics.json`.
 pub fn evaluate_run(gpu: &Gpu, dir: &Path) -> Result<Metrics> {
-    evaluate_run_with(gpu, dir, None, None)
+    evaluate_run_with(gpu, dir, None, &EvalTarget::default())
 }
 
-/// [`evaluate_run`], with LPIPS per image when `lpips` is given, of the checkpoint of `step`
-/// when given (renders in `dir/eval_STEP/`, metrics in `dir/metrics_STEP.json`; the latest
-/// checkpoint's are `eval/` and `metrics.json`).
+/// Which checkpoint and which views `gsd eval` evaluates.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EvalTarget {
+    /// The checkpoint of this step; `None` = the latest.
+    pub step: Option<u32>,
+    /// The split's train views instead of its test views: how well the model fits what it
+    /// was trained on (a test/train gap is overfitting; a low train PSNR is a fitting problem).
+    pub train_views: bool,
+}
+
+impl EvalTarget {
+    /// `eval[_train][_STEP]/` and `metrics[_train][_STEP].json` in `dir`: the latest
+    /// checkpoint's test-view results are `eval/` and `metrics.json`.
+    pub fn paths(&self, dir: &Path) -> (PathBuf, PathBuf) {
+        let mut tag = String::new();
+        if self.train_views {
+            tag.push_str("_train");
+        }
+        if let Some(s) = self.step {
+            tag.push_str(&format!("_{s:06}"));
+        }
+        (
+            dir.join(format!("eval{tag}")),
+            dir.join(format!("metrics{tag}.json")),
+        )
+    }
+}
+
+/// [`evaluate_run`], with LPIPS per image when `lpips` is given, of the checkpoint and views
+/// `target` names (output paths: [`EvalTarget::paths`]).
 pub fn evaluate_run_with(
     gpu: &Gpu,
     dir: &Path,
     lpips: Option<&LpipsScorer>,
-    step: Option<u32>,
+    target: &EvalTarget,
 ) -> Result<Metrics> {
     let (run, cfg) = read_run(dir)?;
-    let (ckpt, ckpt_path) = match step {
+    let (ckpt, ckpt_path) = match target.step {
         None => read_run_splats(dir)?,
         Some(s) => {
             let p = crate::train::checkpoint::checkpoint_path(dir, s);
@@ -91,9 +121,13 @@ pub fn evaluate_run_with(
     };
     let scene = load_scene(gpu, &run, &cfg)?;
     let split = split(&scene, &run)?;
+    let (views, which) = match target.train_views {
+        true => (&split.train, "train"),
+        false => (&split.test, "test"),
+    };
     anyhow::ensure!(
-        !split.test.is_empty(),
-        "scene {} has no test views",
+        !views.is_empty(),
+        "scene {} has no {which} views",
         scene.name
     );
     let gs = GpuSplats::upload(gpu, &ckpt.splats)
@@ -106,15 +140,9 @@ pub fn evaluate_run_with(
         ..Default::default()
     };
     let masked = scene.format == SceneFormat::Dtu;
-    let (out_dir, metrics_path) = match step {
-        None => (dir.join("eval"), dir.join("metrics.json")),
-        Some(s) => (
-            dir.join(format!("eval_{s:06}")),
-            dir.join(format!("metrics_{s:06}.json")),
-        ),
-    };
+    let (out_dir, metrics_path) = target.paths(dir);
     let mut images = Vec::new();
-    for &i in &split.test {
+    for &i in views {
         let view = &scene.views[i];
         let cam = view.camera;
         let r = render_test_view(gpu, &rast, &gs, view, &settings, masked)?;
@@ -160,6 +188,7 @@ pub fn evaluate_run_with(
         lpips: lpips.map(|_| images.iter().filter_map(|m| m.lpips).sum::<f64>() / n),
         lpips_net: lpips.map(|l| l.net().name().to_string()),
         depth_error: mean_depth_error(&images),
+        train_views: target.train_views,
         images,
     };
     write_json(&metrics_path, &metrics)?;
@@ -283,8 +312,9 @@ pub fn summary(m: &Metrics) -> String {
     }
     let _ = write!(
         s,
-        "mean ({} test views{}) PSNR {:.3}  SSIM {:.4}{}",
+        "mean ({} {} views{}) PSNR {:.3}  SSIM {:.4}{}",
         m.images.len(),
+        if m.train_views { "train" } else { "test" },
         if m.masked { ", masked" } else { "" },
         m.psnr,
         m.ssim,
