@@ -1,6 +1,6 @@
 //! `test_every`: test-view PSNR/SSIM logged during training are those `gsd eval` reports for
-//! the same step (`--step` for an earlier checkpoint), and measuring them leaves the run
-//! bit-identical.
+//! the same step (`--step` for an earlier checkpoint; at a densification step, for the model
+//! before that round), and measuring them leaves the run bit-identical. `--train-views`.
 
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
@@ -15,14 +15,19 @@ fn at(step: Option<u32>, train_views: bool) -> gsd::eval::EvalTarget {
 }
 
 fn train(gpu: &Gpu, dir: &Path, test_every: u32) {
+    train_with(gpu, dir, test_every, 5, 20);
+}
+
+/// 40 steps on 3 synthetic views, densifying every 10 steps after `densify_from` (until 20).
+fn train_with(gpu: &Gpu, dir: &Path, test_every: u32, densify_from: u32, checkpoint_every: u32) {
     let mut config = TrainConfig::preset("synthetic").unwrap();
     config.iters = ITERS;
     config.log_every = 25;
     config.sh_increase_every = 10;
-    config.densify.from = 5;
+    config.densify.from = densify_from;
     config.densify.interval = 10;
     config.test_every = test_every;
-    config.checkpoint_every = 20;
+    config.checkpoint_every = checkpoint_every;
     let opts = TrainOptions {
         run: RunInfo {
             scene: "synthetic".into(),
@@ -111,5 +116,39 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
     let mt20 = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(Some(20), true)).unwrap();
     assert_eq!((mt20.step, mt20.train_views), (20, true));
     assert!(b.join("metrics_train_000020.json").is_file());
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// At a densification step the logged test metrics are those of the model before the split
+/// round (as 3DGS's training_report): equal to `gsd eval` of a run that skips that round.
+#[test]
+fn test_metrics_at_a_densification_step_precede_it() {
+    let gpu = Gpu::new(None).unwrap();
+    let base = std::env::temp_dir().join(format!("gsd_test_densify_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (a, b) = (base.join("densified"), base.join("skipped"));
+    train_with(&gpu, &a, 10, 5, 10); // densifies at step 10
+    train_with(&gpu, &b, 0, 10, 10); // its first round would be at 20: none before 20
+    let log = gsd::train::log::read_log(&a.join("log.jsonl")).unwrap();
+    let at10 = log.iter().find(|r| r.step == 10).unwrap();
+    let ca = checkpoint::load(&checkpoint::checkpoint_path(&a, 10)).unwrap();
+    let cb = checkpoint::load(&checkpoint::checkpoint_path(&b, 10)).unwrap();
+    assert_ne!(
+        ca.splats.len(),
+        cb.splats.len(),
+        "step 10 densified run a only"
+    );
+    let target = gsd::eval::EvalTarget {
+        step: Some(10),
+        train_views: false,
+    };
+    let before = gsd::eval::evaluate_run_with(&gpu, &b, None, &target).unwrap();
+    assert!(
+        (at10.test_psnr.unwrap() - before.psnr).abs() < 1e-9,
+        "{:?} vs {}",
+        at10.test_psnr,
+        before.psnr
+    );
+    assert!((at10.test_ssim.unwrap() - before.ssim).abs() < 1e-9);
     let _ = std::fs::remove_dir_all(&base);
 }

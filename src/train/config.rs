@@ -74,7 +74,8 @@ pub struct TrainConfig {
     /// Steps between progress lines on stderr.
     pub progress_every: u32,
     /// Steps between evaluations of the test views during training (0 = never): their mean
-    /// PSNR/SSIM (as `gsd eval` defines them) go into the JSONL log and the progress output.
+    /// PSNR/SSIM (as `gsd eval` defines them) go into the JSONL log and the progress output,
+    /// measured before that step's densification (as 3DGS's training_report).
     pub test_every: u32,
     /// Steps between checkpoints (0 = only at the end); the end always gets one.
     pub checkpoint_every: u32,

@@ -404,8 +404,13 @@ impl<'g> Trainer<'g> {
     /// Mean PSNR and SSIM of the current model over the split's test views, rendered as
     /// `gsd eval` renders them (no DropGaussian, the configured background).
     pub fn test_metrics(&self) -> Result<(f64, f64)> {
+        self.test_metrics_at(self.step)
+    }
+
+    /// [`Trainer::test_metrics`] with the SH degree of step `it`.
+    fn test_metrics_at(&self, it: u32) -> Result<(f64, f64)> {
         let settings = RenderSettings {
-            sh_degree: self.sh_degree(self.step),
+            sh_degree: self.sh_degree(it),
             background: self.cfg.background,
             ..Default::default()
         };
@@ -439,6 +444,16 @@ impl<'g> Trainer<'g> {
     /// One optimisation step. With `measure`, reads back the loss and the render to return a
     /// log record (a GPU sync; not every step).
     pub fn step(&mut self, measure: bool) -> Result<Option<LogRecord>> {
+        self.step_and_test(measure, false)
+    }
+
+    /// [`Trainer::step`]; with `test` the record also holds the test views' PSNR/SSIM, measured
+    /// after the optimiser step and before this step's densification, as 3DGS's
+    /// training_report does: right after a split round the children have not settled yet
+    /// (test PSNR falls by 10+ dB for a few dozen steps on the synthetic scene), which says
+    /// nothing about the model being trained.
+    pub fn step_and_test(&mut self, measure: bool, test: bool) -> Result<Option<LogRecord>> {
+        let measure = measure || test;
         let it = self.step + 1;
         let view = self.next_view();
         let background = if self.cfg.random_background {
@@ -638,6 +653,11 @@ impl<'g> Trainer<'g> {
         } else {
             None
         };
+        let mut record = record;
+        if let (true, Some(r)) = (test, record.as_mut()) {
+            let (p, s) = self.test_metrics_at(it)?;
+            (r.test_psnr, r.test_ssim) = (Some(p), Some(s));
+        }
         self.profiler.mark(self.gpu, "measure");
         self.density_control(it)?;
         self.profiler.mark(self.gpu, "densify");
@@ -809,11 +829,9 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
         let log_now = every(it, cfg.log_every) || it == end || test_now;
         let progress_now =
             !matches!(progress, Progress::Quiet) && (every(it, cfg.progress_every) || it == end);
-        if let Some(mut r) = trainer.step(log_now || progress_now)? {
+        if let Some(mut r) = trainer.step_and_test(log_now || progress_now, test_now)? {
             r.elapsed_s = start.elapsed().as_secs_f64();
-            if test_now {
-                let (p, s) = trainer.test_metrics()?;
-                (r.test_psnr, r.test_ssim) = (Some(p), Some(s));
+            if let (Some(p), Some(s)) = (r.test_psnr, r.test_ssim) {
                 progress.note(&format!(
                     "test views at step {it}: PSNR {p:.3} SSIM {s:.4} ({} Gaussians)",
                     r.gaussians
