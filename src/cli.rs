@@ -74,9 +74,9 @@ pub enum NetsCommand {
     /// --weights, the usable models in the Hugging Face cache.
     Check(NetsCheckArgs),
     /// Run a network on tensors of a safetensors file: dino/dinov2 read `input`
-    /// [N,3,H,W] (normalised) and write `last_hidden_state`; dpt reads `input` [N,3,H,W] in
+    /// `[N,3,H,W]` (normalised) and write `last_hidden_state`; dpt reads `input` `[N,3,H,W]` in
     /// [-1,1] and writes `output`, the predicted depth [N,H',W']; lpips reads `input0`,
-    /// `input1` in [-1,1] and writes `output` [N,1,1,1].
+    /// `input1` in [-1,1] and writes `output` `[N,1,1,1]`.
     Run(NetsRunArgs),
 }
 
@@ -252,7 +252,7 @@ pub struct RenderArgs {
     /// Active SH degree (default: the model's).
     #[arg(long)]
     pub sh_degree: Option<u32>,
-    /// Background colour r,g,b in [0,1].
+    /// Background colour r,g,b, each in 0..=1.
     #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
     pub background: Vec<f32>,
     /// Image size of the default camera.

@@ -120,9 +120,9 @@ pub(crate) struct DimsCoef {
 
 /// What one loss evaluation leaves on the GPU.
 pub struct LossOutput {
-    /// [4] f32: total loss, L1, SSIM, 0. Read it with [`read_loss`].
+    /// \[4\] f32: total loss, L1, SSIM, 0. Read it with [`read_loss`].
     pub loss: Buffer,
-    /// [H*W*4] ∂L/∂pred for the rasterizer's image layout (0 in the alpha slot).
+    /// \[H*W*4\] ∂L/∂pred for the rasterizer's image layout (0 in the alpha slot).
     pub grad: Buffer,
     pub width: u32,
     pub height: u32,
@@ -216,8 +216,8 @@ impl PhotometricLoss {
         }
     }
 
-    /// Records the loss of `pred` ([H*W*4] rgb+alpha, alpha ignored) against `target`
-    /// ([H*W*4] rgb + an ignored channel, see [`rgba_target`]) and its gradient into new output
+    /// Records the loss of `pred` (\[H*W*4\] rgb+alpha, alpha ignored) against `target`
+    /// (\[H*W*4\] rgb + an ignored channel, see [`rgba_target`]) and its gradient into new output
     /// buffers.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_backward(

@@ -233,7 +233,7 @@ fn mean_abs_diff(a: &[f64], b: &[f64]) -> f64 {
 
 /// [`l1_ssim_loss_f64`] and its analytic gradient with respect to `pred` (`[H*W*3]`), computed
 /// the way the GPU kernel does it: per-pixel partials of the SSIM map with respect to the
-/// filtered moments (E[x], E[x²], E[xy]) filtered back with the same (symmetric, zero-padded)
+/// filtered moments (E\[x\], E\[x²\], E\[xy\]) filtered back with the same (symmetric, zero-padded)
 /// window. ∂|d|/∂d at d = 0 is taken as 0 (as torch does).
 pub fn l1_ssim_grad_f64(
     pred: &[f64],

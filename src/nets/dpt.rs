@@ -207,7 +207,7 @@ impl DPTConfig {
 
     /// Encoder layers (0-based) whose outputs feed the neck, in order. As transformers, by
     /// membership (`idx in backbone_out_indices`): ascending; for the hybrid only entries
-    /// [2:] count (neck inputs 0, 1 are BiT maps).
+    /// \[2:\] count (neck inputs 0, 1 are BiT maps).
     pub fn taps(&self) -> Vec<usize> {
         let list: &[usize] = if self.is_hybrid {
             self.backbone_out_indices.get(2..).unwrap_or(&[])

@@ -23,7 +23,7 @@ fn save_atomic(path: &Path, save: impl FnOnce(&Path) -> image::ImageResult<()>) 
         .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
-/// RGB from an interleaved [H*W*C] buffer (C = 3 or 4), clamped to [0,1] and quantised.
+/// RGB from an interleaved \[H*W*C\] buffer (C = 3 or 4), clamped to \[0,1\] and quantised.
 pub fn save_rgb(path: &Path, data: &[f32], width: u32, height: u32, channels: usize) -> Result<()> {
     let bytes: Vec<u8> = data
         .chunks_exact(channels)

@@ -120,7 +120,7 @@ pub struct GpuGrads {
     pub quats: Buffer,
     pub opacities: Buffer,
     pub sh: Buffer,
-    /// [N*5]: ∂L/∂(mean2d x, y) in pixels and ∂L/∂(conic a, b, c).
+    /// \[N*5\]: ∂L/∂(mean2d x, y) in pixels and ∂L/∂(conic a, b, c).
     pub proj2d: Buffer,
 }
 
@@ -154,9 +154,9 @@ impl GpuGrads {
 pub struct Frame {
     pub width: u32,
     pub height: u32,
-    /// [H*W*4]: rgb over the background, accumulated alpha.
+    /// \[H*W*4\]: rgb over the background, accumulated alpha.
     pub img: Buffer,
-    /// [H*W]: Σ wᵢ·zᵢ (alpha-weighted camera depth); divide by alpha for the normalised depth.
+    /// \[H*W\]: Σ wᵢ·zᵢ (alpha-weighted camera depth); divide by alpha for the normalised depth.
     pub depth: Buffer,
     pub num_intersections: u32,
     grads_per_part: u32,
@@ -173,7 +173,7 @@ pub struct Frame {
 }
 
 /// Per-Gaussian densification statistics accumulated by every backward pass:
-/// [N*3] = Σ‖∂L/∂mean2d‖ (NDC units), times visible, max 2D radius in pixels.
+/// \[N*3\] = Σ‖∂L/∂mean2d‖ (NDC units), times visible, max 2D radius in pixels.
 pub fn new_stats(gpu: &Gpu, n: u32) -> Buffer {
     gpu.buffer("densify_stats", 12 * n as u64)
 }
@@ -661,7 +661,7 @@ impl Rasterizer {
         })
     }
 
-    /// Gradients of L given ∂L/∂img [H*W*4] and ∂L/∂depth [H*W] (alpha-weighted depth) into
+    /// Gradients of L given ∂L/∂img \[H*W*4\] and ∂L/∂depth \[H*W\] (alpha-weighted depth) into
     /// `grads`; densification statistics accumulate into `stats` ([`new_stats`]).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(

@@ -20,7 +20,7 @@ pub const EXCLUDED_IDS: [usize; 15] = [3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 36
 pub const NUM_IDS: usize = 49;
 
 /// Decomposes a 3×4 P = K [R | t] into (K, R, t), with K upper triangular,
-/// positive diagonal, K[2][2] = 1 and det R = +1 (an RQ decomposition by
+/// positive diagonal, `K[2][2]` = 1 and det R = +1 (an RQ decomposition by
 /// Gram–Schmidt from the last row up).
 /// (K, R, t) of a decomposed projection matrix.
 pub type Krt = ([[f64; 3]; 3], [[f64; 3]; 3], [f64; 3]);
@@ -56,7 +56,7 @@ pub fn decompose_projection(p: [[f64; 4]; 3]) -> Result<Krt> {
         // k00 was chosen positive, so fix the handedness through row 0 of R.
         bail!("projection matrix decomposes to a reflection");
     }
-    // t = K⁻¹ p4 (back substitution), then normalise K so K[2][2] = 1.
+    // t = K⁻¹ p4 (back substitution), then normalise K so `K[2][2]` = 1.
     let t2 = p4[2] / k[2][2];
     let t1 = (p4[1] - k[1][2] * t2) / k[1][1];
     let t0 = (p4[0] - k[0][1] * t1 - k[0][2] * t2) / k[0][0];

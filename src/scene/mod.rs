@@ -64,9 +64,9 @@ pub struct View {
     pub id: usize,
     pub subset: Subset,
     pub camera: Camera,
-    /// Linear RGB in [0, 1], row-major [H*W*3] (no gamma conversion).
+    /// Linear RGB in \[0, 1\], row-major \[H*W*3\] (no gamma conversion).
     pub image: Vec<f32>,
-    /// Object mask [H*W], 1 = object, 0 = background (DTU evaluation).
+    /// Object mask \[H*W\], 1 = object, 0 = background (DTU evaluation).
     pub mask: Option<Vec<f32>>,
     /// Near/far depth bounds of this view, when known.
     pub bounds: Option<[f32; 2]>,

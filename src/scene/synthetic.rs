@@ -248,7 +248,7 @@ pub fn noisy_points(gt: &Splats, seed: u64) -> PointCloud {
     pts
 }
 
-/// Ground-truth camera depth of a view ([H*W], 0 where nothing is hit).
+/// Ground-truth camera depth of a view (\[H*W\], 0 where nothing is hit).
 pub fn render_depth(gpu: &Gpu, seed: u64, cam: &Camera) -> Result<Vec<f32>> {
     let gs = GpuSplats::upload(gpu, &ground_truth(seed))?;
     let settings = RenderSettings {

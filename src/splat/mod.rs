@@ -34,11 +34,11 @@ pub fn sh_coeffs(degree: u32) -> usize {
 }
 
 /// Gaussian parameters, flat row-major arrays (gsplat names and conventions):
-/// - `means` [N,3] world positions
-/// - `log_scales` [N,3] (the renderer uses exp)
-/// - `quats` [N,4] (w,x,y,z), unnormalised (the renderer normalises)
-/// - `opacities` [N] logits (the renderer uses sigmoid)
-/// - `sh` [N,K,3], K = (sh_degree+1)², standard real SH basis, coefficient-major per Gaussian
+/// - `means` \[N,3\] world positions
+/// - `log_scales` \[N,3\] (the renderer uses exp)
+/// - `quats` \[N,4\] (w,x,y,z), unnormalised (the renderer normalises)
+/// - `opacities` \[N\] logits (the renderer uses sigmoid)
+/// - `sh` \[N,K,3\], K = (sh_degree+1)², standard real SH basis, coefficient-major per Gaussian
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Splats {
     pub means: Vec<f32>,

@@ -30,7 +30,7 @@ pub struct Checkpoint {
     pub step: u32,
     pub splats: Splats,
     pub adam: AdamState,
-    /// [N*3] densification statistics ([`crate::render::raster::new_stats`]).
+    /// \[N*3\] densification statistics ([`crate::render::raster::new_stats`]).
     pub stats: Vec<f32>,
     /// State of the run's RNG (view shuffle, random backgrounds).
     pub rng_state: u64,
