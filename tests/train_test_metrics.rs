@@ -6,7 +6,7 @@ use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
 use gsd::train::trainer::{self, TrainOptions};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 const ITERS: u32 = 40;
 
@@ -43,12 +43,18 @@ fn train_with(gpu: &Gpu, dir: &Path, test_every: u32, densify_from: u32, checkpo
     trainer::train(gpu, &opts).unwrap();
 }
 
+/// An empty temp folder for `tag` and two run folders `a`, `b` in it.
+fn fresh(tag: &str, a: &str, b: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let base = std::env::temp_dir().join(format!("gsd_{tag}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (a, b) = (base.join(a), base.join(b));
+    (base, a, b)
+}
+
 #[test]
 fn logged_test_metrics_match_eval_and_change_nothing() {
     let gpu = Gpu::new(None).unwrap();
-    let base = std::env::temp_dir().join(format!("gsd_test_every_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&base);
-    let (a, b) = (base.join("plain"), base.join("tested"));
+    let (base, a, b) = fresh("test_every", "plain", "tested");
     train(&gpu, &a, 0);
     train(&gpu, &b, 20);
     let ca = checkpoint::load(&checkpoint::checkpoint_path(&a, ITERS)).unwrap();
@@ -124,9 +130,7 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
 #[test]
 fn test_metrics_at_a_densification_step_precede_it() {
     let gpu = Gpu::new(None).unwrap();
-    let base = std::env::temp_dir().join(format!("gsd_test_densify_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&base);
-    let (a, b) = (base.join("densified"), base.join("skipped"));
+    let (base, a, b) = fresh("test_densify", "densified", "skipped");
     train_with(&gpu, &a, 10, 5, 10); // densifies at step 10
     train_with(&gpu, &b, 0, 10, 10); // its first round would be at 20: none before 20
     let log = gsd::train::log::read_log(&a.join("log.jsonl")).unwrap();
