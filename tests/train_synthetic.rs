@@ -85,32 +85,10 @@ fn extent_scale_multiplies_the_camera_extent() {
     }
 }
 
-/// RGBA renders of every rig view of `splats`, as the scene renders its ground truth.
-fn rig_renders(gpu: &Gpu, splats: &gsd::splat::Splats) -> Vec<Vec<f32>> {
-    use gsd::render::raster::{GpuSplats, Rasterizer};
-    let rast = Rasterizer::new(gpu);
-    let gs = GpuSplats::upload(gpu, splats).unwrap();
-    let settings = gsd::render::RenderSettings {
-        sh_degree: 0,
-        ..Default::default()
-    };
-    synthetic::cameras()
-        .iter()
-        .map(|cam| {
-            let frame = rast.forward(gpu, &gs, cam, &settings).unwrap();
-            gpu.read(&frame.img, 4 * (cam.width * cam.height) as usize)
-        })
-        .collect()
-}
-
-/// PSNR over the RGB channels of two RGBA images.
+/// PSNR of two RGB images.
 fn psnr_rgb(a: &[f32], b: &[f32]) -> f64 {
-    let se: f64 = a
-        .chunks_exact(4)
-        .zip(b.chunks_exact(4))
-        .flat_map(|(p, q)| (0..3).map(move |k| ((p[k] - q[k]) as f64).powi(2)))
-        .sum();
-    -10.0 * (se / (a.len() / 4 * 3) as f64).log10()
+    let se: f64 = a.iter().zip(b).map(|(p, q)| ((p - q) as f64).powi(2)).sum();
+    -10.0 * (se / a.len() as f64).log10()
 }
 
 /// The ground truth must be recoverable: a model a hair away from it renders nearly the same
@@ -125,7 +103,10 @@ fn ground_truth_is_robust_to_tiny_depth_changes() {
     for i in 0..synthetic::BACKDROP_GAUSSIANS {
         moved.means[3 * i + 2] += 0.005 * (2.0 * rng.uniform() - 1.0);
     }
-    let (want, got) = (rig_renders(&gpu, &gt), rig_renders(&gpu, &moved));
+    let (want, got) = (
+        synthetic::render_rig(&gpu, &gt).unwrap(),
+        synthetic::render_rig(&gpu, &moved).unwrap(),
+    );
     let psnr: Vec<f64> = want.iter().zip(&got).map(|(a, b)| psnr_rgb(a, b)).collect();
     println!("PSNR per rig view after ±0.005 in depth: {psnr:.1?}");
     assert_eq!(psnr.len(), synthetic::COLS * synthetic::ROWS);

@@ -203,34 +203,47 @@ fn ring(s: &mut Splats, rng: &mut Rng, c: [f32; 3], big: f32, small: f32) {
 /// are a noisy subsample (every 3rd Gaussian, σ = 0.03) of the ground-truth means.
 pub fn build(gpu: &Gpu, seed: u64) -> Result<Scene> {
     let gt = ground_truth(seed);
+    let images = render_rig(gpu, &gt).context("rendering the synthetic ground truth")?;
+    let views = cameras()
+        .into_iter()
+        .zip(images)
+        .enumerate()
+        .map(|(id, (camera, image))| View {
+            name: format!("synthetic_{id:02}"),
+            id,
+            subset: Subset::All,
+            camera,
+            image,
+            mask: None,
+            bounds: Some(BOUNDS),
+        })
+        .collect();
+    let mut scene = Scene::from_views("synthetic", SceneFormat::Synthetic, views)?;
+    scene.points = Some(noisy_points(&gt, seed));
+    Ok(scene)
+}
+
+/// RGB renders (row-major, H·W·3) of `splats` from every rig camera, as the ground truth is
+/// rendered (SH degree 0, black background).
+pub fn render_rig(gpu: &Gpu, splats: &Splats) -> Result<Vec<Vec<f32>>> {
     let rast = Rasterizer::new(gpu);
-    let gs = GpuSplats::upload(gpu, &gt).context("uploading the synthetic ground truth")?;
+    let gs = GpuSplats::upload(gpu, splats)?;
     let settings = RenderSettings {
         sh_degree: 0,
         ..Default::default()
     };
-    let mut views = Vec::new();
-    for (id, cam) in cameras().into_iter().enumerate() {
-        let frame = rast.forward(gpu, &gs, &cam, &settings)?;
-        let px = (cam.width * cam.height) as usize;
-        let rgba: Vec<f32> = gpu.read(&frame.img, 4 * px);
-        let image = rgba
-            .chunks_exact(4)
-            .flat_map(|p| [p[0], p[1], p[2]])
-            .collect();
-        views.push(View {
-            name: format!("synthetic_{id:02}"),
-            id,
-            subset: Subset::All,
-            camera: cam,
-            image,
-            mask: None,
-            bounds: Some(BOUNDS),
-        });
-    }
-    let mut scene = Scene::from_views("synthetic", SceneFormat::Synthetic, views)?;
-    scene.points = Some(noisy_points(&gt, seed));
-    Ok(scene)
+    cameras()
+        .iter()
+        .map(|cam| {
+            let frame = rast.forward(gpu, &gs, cam, &settings)?;
+            let px = (cam.width * cam.height) as usize;
+            let rgba: Vec<f32> = gpu.read(&frame.img, 4 * px);
+            Ok(rgba
+                .chunks_exact(4)
+                .flat_map(|p| [p[0], p[1], p[2]])
+                .collect())
+        })
+        .collect()
 }
 
 /// Every 3rd ground-truth mean with Gaussian noise, colours from the DC term.

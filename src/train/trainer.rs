@@ -615,7 +615,7 @@ impl<'g> Trainer<'g> {
         gpu.queue.submit(Some(enc.finish()));
         self.profiler.mark(self.gpu, "adam");
 
-        let record = if measure {
+        let mut record = if measure {
             let v = read_loss(gpu, &size.loss);
             let depth = size
                 .depth
@@ -653,7 +653,6 @@ impl<'g> Trainer<'g> {
         } else {
             None
         };
-        let mut record = record;
         if let (true, Some(r)) = (test, record.as_mut()) {
             let (p, s) = self.test_metrics_at(it)?;
             (r.test_psnr, r.test_ssim) = (Some(p), Some(s));
