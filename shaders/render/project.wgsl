@@ -16,12 +16,12 @@
 // backward only
 @group(0) @binding(10) var<storage, read> rank: array<u32>;
 @group(0) @binding(11) var<storage, read> offsets: array<u32>;
-// per-intersection partial sums, split over four bindings (each ≤ the storage-binding limit;
-// P.flags.w intersections per part)
-@group(0) @binding(12) var<storage, read> isect_grads0: array<f32>;
-@group(0) @binding(21) var<storage, read> isect_grads1: array<f32>;
-@group(0) @binding(22) var<storage, read> isect_grads2: array<f32>;
-@group(0) @binding(23) var<storage, read> isect_grads3: array<f32>;
+// per-intersection partial sums, three vec4 each (rasterize.wgsl, NQV), split over four
+// bindings (each ≤ the storage-binding limit; P.flags.w intersections per part)
+@group(0) @binding(12) var<storage, read> isect_grads0: array<vec4<f32>>;
+@group(0) @binding(21) var<storage, read> isect_grads1: array<vec4<f32>>;
+@group(0) @binding(22) var<storage, read> isect_grads2: array<vec4<f32>>;
+@group(0) @binding(23) var<storage, read> isect_grads3: array<vec4<f32>>;
 @group(0) @binding(13) var<storage, read_write> v_means: array<f32>;
 @group(0) @binding(14) var<storage, read_write> v_log_scales: array<f32>;
 @group(0) @binding(15) var<storage, read_write> v_quats: array<f32>;
@@ -223,21 +223,17 @@ struct IsectGrad {
     c: vec2<f32>,
 }
 
-fn isect_grad_of(v: array<f32, 10>) -> IsectGrad {
-    return IsectGrad(vec4<f32>(v[0], v[1], v[2], v[3]), vec4<f32>(v[4], v[5], v[6], v[7]), vec2<f32>(v[8], v[9]));
-}
-
 // The ten partial sums of intersection slot k (which of the four parts holds it: P.flags.w).
 fn load_isect_grad(k: u32) -> IsectGrad {
-    let o = 10u * (k % P.flags.w);
-    var v: array<f32, 10>;
+    let o = 3u * (k % P.flags.w);
+    var g: IsectGrad;
     switch k / P.flags.w {
-        case 0u: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads0[o + q]; } }
-        case 1u: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads1[o + q]; } }
-        case 2u: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads2[o + q]; } }
-        default: { for (var q = 0u; q < 10u; q++) { v[q] = isect_grads3[o + q]; } }
+        case 0u: { g = IsectGrad(isect_grads0[o], isect_grads0[o + 1u], isect_grads0[o + 2u].xy); }
+        case 1u: { g = IsectGrad(isect_grads1[o], isect_grads1[o + 1u], isect_grads1[o + 2u].xy); }
+        case 2u: { g = IsectGrad(isect_grads2[o], isect_grads2[o + 1u], isect_grads2[o + 2u].xy); }
+        default: { g = IsectGrad(isect_grads3[o], isect_grads3[o + 1u], isect_grads3[o + 2u].xy); }
     }
-    return isect_grad_of(v);
+    return g;
 }
 
 fn write_zero_grads(i: u32) {

@@ -15,11 +15,12 @@
 // backward only
 @group(0) @binding(9) var<storage, read> v_img: array<f32>;
 @group(0) @binding(10) var<storage, read> v_depth: array<f32>;
-// per-intersection partial sums, split over four bindings (P.flags.w intersections per part)
-@group(0) @binding(11) var<storage, read_write> isect_grads0: array<f32>;
-@group(0) @binding(14) var<storage, read_write> isect_grads1: array<f32>;
-@group(0) @binding(15) var<storage, read_write> isect_grads2: array<f32>;
-@group(0) @binding(16) var<storage, read_write> isect_grads3: array<f32>;
+// per-intersection partial sums, NQV vec4 each, split over four bindings (P.flags.w
+// intersections per part)
+@group(0) @binding(11) var<storage, read_write> isect_grads0: array<vec4<f32>>;
+@group(0) @binding(14) var<storage, read_write> isect_grads1: array<vec4<f32>>;
+@group(0) @binding(15) var<storage, read_write> isect_grads2: array<vec4<f32>>;
+@group(0) @binding(16) var<storage, read_write> isect_grads3: array<vec4<f32>>;
 @group(0) @binding(12) var<storage, read> final_t_in: array<f32>;
 @group(0) @binding(13) var<storage, read> last_in: array<u32>;
 
@@ -28,6 +29,9 @@ const NPIX: u32 = 64u; // pixels (= threads) per tile
 // Σw·∂L/∂depth, with s = e^−σ·∂L/∂α (0 where α is clamped) and w = α·T. Everything the
 // projection backward needs is linear in these, so per-tile sums simply add up per Gaussian.
 const NQ: u32 = 10u;
+// They are stored as three vec4 in that order, the last two lanes zero: a vector store or load
+// is one access where ten scalars are ten (on CPU adapters each access is a loop over lanes).
+const NQV: u32 = 3u;
 
 // (alpha, e^−σ) of splat (xy, conic, opacity) at pixel centre pc; alpha = 0 when skipped.
 fn splat_alpha(xy: vec2<f32>, conic: vec3<f32>, opac: f32, pc: vec2<f32>) -> vec2<f32> {
@@ -38,13 +42,14 @@ fn splat_alpha(xy: vec2<f32>, conic: vec3<f32>, opac: f32, pc: vec2<f32>) -> vec
     return vec2<f32>(select(alpha, 0.0, sigma < 0.0 || alpha < ALPHA_MIN), vis);
 }
 
-fn write_grad(slot: u32, q: u32, v: f32) {
-    let o = NQ * (slot % P.flags.w) + q;
+// Vector v (0..NQV) of intersection slot's partial sums.
+fn write_grad(slot: u32, v: u32, x: vec4<f32>) {
+    let o = NQV * (slot % P.flags.w) + v;
     switch slot / P.flags.w {
-        case 0u: { isect_grads0[o] = v; }
-        case 1u: { isect_grads1[o] = v; }
-        case 2u: { isect_grads2[o] = v; }
-        default: { isect_grads3[o] = v; }
+        case 0u: { isect_grads0[o] = x; }
+        case 1u: { isect_grads1[o] = x; }
+        case 2u: { isect_grads2[o] = x; }
+        default: { isect_grads3[o] = x; }
     }
 }
 
@@ -265,10 +270,19 @@ fn rasterize_backward(
             b_part[o + 9u * NPIX] = c.c.w;
         }
         workgroupBarrier();
-        for (var e = lid; e < cnt * NQ; e += NPIX) {
-            var sum = 0.0;
-            for (var i = 0u; i < NPIX; i++) { sum += b_part[e * NPIX + i]; }
-            write_grad(b_slot[e / NQ], e % NQ, sum);
+        for (var e = lid; e < cnt * NQV; e += NPIX) {
+            let j = e / NQV;
+            let v = e % NQV;
+            var sum = vec4<f32>(0.0);
+            for (var c = 0u; c < 4u; c++) {
+                let q = 4u * v + c;
+                if (q < NQ) {
+                    var x = 0.0;
+                    for (var i = 0u; i < NPIX; i++) { x += b_part[(j * NQ + q) * NPIX + i]; }
+                    sum[c] = x;
+                }
+            }
+            write_grad(b_slot[j], v, sum);
         }
         workgroupBarrier();
     }

@@ -184,18 +184,12 @@ fn rasterize_backward_subgroup(
             }
         }
         workgroupBarrier();
-        for (var e = lid; e < cnt * 3u; e += nthreads) {
-            let j = e / 3u;
-            let v = e % 3u;
+        for (var e = lid; e < cnt * NQV; e += nthreads) {
+            let j = e / NQV;
+            let v = e % NQV;
             var sum = vec4<f32>(0.0);
-            for (var i = 0u; i < n_sg; i++) { sum += g_part[(j * MAX_SG + i) * 3u + v]; }
-            let slot = g_slot[j];
-            write_grad(slot, 4u * v, sum.x);
-            write_grad(slot, 4u * v + 1u, sum.y);
-            if (v < 2u) {
-                write_grad(slot, 4u * v + 2u, sum.z);
-                write_grad(slot, 4u * v + 3u, sum.w);
-            }
+            for (var i = 0u; i < n_sg; i++) { sum += g_part[(j * MAX_SG + i) * NQV + v]; }
+            write_grad(g_slot[j], v, sum);
         }
         workgroupBarrier();
     }

@@ -43,8 +43,9 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
     ]
 }
 
-/// Per-intersection partial sums written by the backward compositing kernel.
-const NQ: u64 = 10;
+/// Bytes of the per-intersection partial sums written by the backward compositing kernel
+/// (ten floats as three vec4: `NQV` in rasterize.wgsl).
+const ISECT_GRAD_BYTES: u64 = 48;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -346,7 +347,7 @@ impl Rasterizer {
         let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size);
         self.chunk
             .map(|c| 4 * c)
-            .unwrap_or((limit / (4 * NQ)).min(u32::MAX as u64) as u32)
+            .unwrap_or((limit / ISECT_GRAD_BYTES).min(u32::MAX as u64) as u32)
     }
 
     /// Forces the pixels-per-thread of the subgroup kernels (1, 2, 4 or 8; tests).
@@ -682,7 +683,8 @@ impl Rasterizer {
             .map(|i| {
                 gpu.buffer(
                     "isect_grads",
-                    4 * NQ * m.saturating_sub(i * per_part).min(per_part),
+                    // (an empty part still binds one element)
+                    ISECT_GRAD_BYTES * m.saturating_sub(i * per_part).clamp(1, per_part),
                 )
             })
             .collect();
