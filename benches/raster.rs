@@ -96,15 +96,17 @@ fn main() {
             );
             // per-pass breakdown (serialised, so the sum exceeds the pipelined time slightly)
             let p = Rasterizer::with_profiling(&gpu);
-            for _ in 0..2 {
+            for i in 0..2 {
                 let f = p.forward(&gpu, &gs, &cam, &s).unwrap();
                 p.backward(&gpu, &gs, &f, &v_img, &v_depth, &grads, &stats);
                 gpu.wait();
+                if i == 0 {
+                    p.take_profile(); // warm-up
+                }
             }
             let passes: Vec<String> = p
                 .take_profile()
                 .iter()
-                .skip(10)
                 .map(|(k, v)| format!("{k}={v:.1}"))
                 .collect();
             println!("  passes_ms n={n} size={w}x{h} {}", passes.join(" "));

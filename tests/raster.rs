@@ -241,6 +241,35 @@ fn gradients_match_finite_differences_with_saturated_alpha() {
 }
 
 #[test]
+fn gradients_match_finite_differences_with_a_screen_filling_splat() {
+    // The per-Gaussian sums run in blocks of 32 intersection slots (sum_segments): a backdrop
+    // splat behind everything, touching all 120 8-px tiles, has a segment spanning several
+    // blocks, next to small splats whose segments lie inside one block or straddle two.
+    let (mut s, cam) = smooth_scene(8, 30, 0.9);
+    let (w, h) = (96, 80);
+    let cam = Camera {
+        width: w,
+        height: h,
+        cx: w as f32 / 2.0,
+        cy: h as f32 / 2.0,
+        ..cam
+    };
+    let z = 12.0;
+    s.means[0..3].copy_from_slice(&[0.3, -0.2, z]);
+    let sigma = 60.0 * z / cam.fx;
+    s.log_scales[0..3].copy_from_slice(&[sigma.ln(), (1.2 * sigma).ln(), sigma.ln()]);
+    s.opacities[0] = 0.0; // 0.5
+    let p = render_f64(&s, &cam, &RenderSettings::default()).projected[0]
+        .expect("the backdrop splat is visible");
+    assert_eq!(
+        (p.tile_min, p.tile_max),
+        ([0, 0], [6, 5]),
+        "covers every tile"
+    );
+    fd_check(&s, &cam, &RenderSettings::default(), 1e-4);
+}
+
+#[test]
 fn gradients_are_bit_identical_across_runs_100k() {
     let gpu = gpu();
     let (splats, cam) = gsd::splat::demo::random_scene(11, 100_000, 504, 378);

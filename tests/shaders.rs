@@ -1,15 +1,30 @@
 //! Every WGSL file is parsed and validated by naga, as compiled: files that are composed with
 //! a prelude (render kernels) through their module's `shader_sources`, the rest standalone.
 
-fn validate(name: &str, src: &str) {
+/// Validates `src`; returns the most storage buffers that one of its entry points uses.
+fn validate(name: &str, src: &str) -> u32 {
     let module = naga::front::wgsl::parse_str(src)
         .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
     let mut v = naga::valid::Validator::new(
         naga::valid::ValidationFlags::all(),
         naga::valid::Capabilities::all(),
     );
-    v.validate(&module)
+    let info = v
+        .validate(&module)
         .unwrap_or_else(|e| panic!("{name}: {e:?}"));
+    (0..module.entry_points.len())
+        .map(|i| {
+            let uses = info.get_entry_point(i);
+            module
+                .global_variables
+                .iter()
+                .filter(|(h, g)| {
+                    matches!(g.space, naga::AddressSpace::Storage { .. }) && !uses[*h].is_empty()
+                })
+                .count() as u32
+        })
+        .max()
+        .unwrap_or(0)
 }
 
 fn wgsl_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
@@ -35,9 +50,17 @@ fn every_wgsl_file_validates() {
         .collect();
     assert!(nn.len() > 100, "nn shader variants missing");
     composed.extend(nn);
-    for (name, src) in &composed {
-        validate(name, src);
-    }
+    let most = composed
+        .iter()
+        .map(|(name, src)| validate(name, src))
+        .max()
+        .unwrap();
+    // Gpu::new refuses adapters with fewer (a clear error instead of a failed pipeline)
+    assert_eq!(
+        most,
+        gsd::gpu::Gpu::MIN_STORAGE_BUFFERS,
+        "storage buffers of the hungriest kernel"
+    );
     let mut files = Vec::new();
     wgsl_files(
         &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders"),

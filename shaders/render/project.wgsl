@@ -22,6 +22,9 @@
 @group(0) @binding(21) var<storage, read> isect_grads1: array<vec4<f32>>;
 @group(0) @binding(22) var<storage, read> isect_grads2: array<vec4<f32>>;
 @group(0) @binding(23) var<storage, read> isect_grads3: array<vec4<f32>>;
+// per block of SEG slots, the sums of its first and last run (rasterize.wgsl, sum_segments)
+@group(0) @binding(25) var<storage, read> seg_head: array<vec4<f32>>;
+@group(0) @binding(26) var<storage, read> seg_tail: array<vec4<f32>>;
 @group(0) @binding(13) var<storage, read_write> v_means: array<f32>;
 @group(0) @binding(14) var<storage, read_write> v_log_scales: array<f32>;
 @group(0) @binding(15) var<storage, read_write> v_quats: array<f32>;
@@ -223,6 +226,8 @@ struct IsectGrad {
     c: vec2<f32>,
 }
 
+const SEG: u32 = 32u; // as in rasterize.wgsl
+
 // The ten partial sums of intersection slot k (which of the four parts holds it: P.flags.w).
 fn load_isect_grad(k: u32) -> IsectGrad {
     let o = 3u * (k % P.flags.w);
@@ -266,16 +271,33 @@ fn project_backward(
         return;
     }
 
-    // Sum this Gaussian's per-intersection partial sums in a fixed order (determinism).
+    // This Gaussian's summed per-intersection partial sums (sum_segments): stored at its first
+    // slot when its segment lies in one block of SEG slots, else the tail of its first block
+    // plus the heads of the following ones, in a fixed order (determinism).
     let r = rank[g];
+    let s0 = offsets[r];
+    let s1 = offsets[r + 1u];
     var sa = vec4<f32>(0.0);
     var sb = vec4<f32>(0.0);
     var sc = vec2<f32>(0.0);
-    for (var k = offsets[r]; k < offsets[r + 1u]; k++) {
-        let p = load_isect_grad(k);
-        sa += p.a;
-        sb += p.b;
-        sc += p.c;
+    if (s1 > s0) {
+        let b0 = s0 / SEG;
+        let b1 = (s1 - 1u) / SEG;
+        if (b0 == b1) {
+            let p = load_isect_grad(s0);
+            sa = p.a;
+            sb = p.b;
+            sc = p.c;
+        } else {
+            sa = seg_tail[3u * b0];
+            sb = seg_tail[3u * b0 + 1u];
+            sc = seg_tail[3u * b0 + 2u].xy;
+            for (var b = b0 + 1u; b <= b1; b++) {
+                sa += seg_head[3u * b];
+                sb += seg_head[3u * b + 1u];
+                sc += seg_head[3u * b + 2u].xy;
+            }
+        }
     }
     var acc: array<f32, 10>;
     acc[0] = sa.x; acc[1] = sa.y; acc[2] = sa.z; acc[3] = sa.w;

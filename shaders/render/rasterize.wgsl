@@ -21,6 +21,9 @@
 @group(0) @binding(14) var<storage, read_write> isect_grads1: array<vec4<f32>>;
 @group(0) @binding(15) var<storage, read_write> isect_grads2: array<vec4<f32>>;
 @group(0) @binding(16) var<storage, read_write> isect_grads3: array<vec4<f32>>;
+// sum_segments only: per block of SEG slots, the sums of its first and of its last run
+@group(0) @binding(17) var<storage, read_write> seg_head: array<vec4<f32>>;
+@group(0) @binding(18) var<storage, read_write> seg_tail: array<vec4<f32>>;
 @group(0) @binding(12) var<storage, read> final_t_in: array<f32>;
 @group(0) @binding(13) var<storage, read> last_in: array<u32>;
 
@@ -51,6 +54,63 @@ fn write_grad(slot: u32, v: u32, x: vec4<f32>) {
         case 2u: { isect_grads2[o] = x; }
         default: { isect_grads3[o] = x; }
     }
+}
+
+fn read_grad(slot: u32, v: u32) -> vec4<f32> {
+    let o = NQV * (slot % P.flags.w) + v;
+    switch slot / P.flags.w {
+        case 0u: { return isect_grads0[o]; }
+        case 1u: { return isect_grads1[o]; }
+        case 2u: { return isect_grads2[o]; }
+        default: { return isect_grads3[o]; }
+    }
+}
+
+// Slots per thread of sum_segments (project.wgsl has the same constant).
+const SEG: u32 = 32u;
+
+// Stores the sums of run [start, end) of one Gaussian's slots, which lies in block b of SEG
+// slots: at slot start (the whole segment when it starts and ends in this block), and as the
+// block's head (first run) and/or tail (last run), which project_backward adds up for
+// segments that cross blocks.
+fn store_run(b: u32, start: u32, end: u32, s: array<vec4<f32>, 3>) {
+    for (var v = 0u; v < NQV; v++) {
+        write_grad(start, v, s[v]);
+        if (start == b * SEG) { seg_head[NQV * b + v] = s[v]; }
+        if (end == min(b * SEG + SEG, P.flags.z)) { seg_tail[NQV * b + v] = s[v]; }
+    }
+}
+
+// Sums each Gaussian's per-intersection partial sums (its slots are contiguous: one segment
+// per Gaussian, in depth order) in fixed blocks of SEG slots, one block per thread, so the
+// work per thread is the same however many tiles a Gaussian touches (one loop per Gaussian
+// idled most SIMD lanes behind the few large splats). The order of the additions is fixed,
+// so gradients stay bit-reproducible.
+@compute @workgroup_size(64)
+fn sum_segments(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let b = linear_group(wid, nwg) * 64u + lid;
+    let m = P.flags.z;
+    let s0 = b * SEG;
+    if (s0 >= m) { return; }
+    let s1 = min(s0 + SEG, m);
+    var g = isect_gauss[s0];
+    var start = s0;
+    var s = array<vec4<f32>, 3>(read_grad(s0, 0u), read_grad(s0, 1u), read_grad(s0, 2u));
+    for (var k = s0 + 1u; k < s1; k++) {
+        let gk = isect_gauss[k];
+        if (gk != g) {
+            store_run(b, start, k, s);
+            start = k;
+            g = gk;
+            s = array<vec4<f32>, 3>(vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0));
+        }
+        for (var v = 0u; v < NQV; v++) { s[v] += read_grad(k, v); }
+    }
+    store_run(b, start, s1, s);
 }
 
 struct TileInfo {

@@ -1,7 +1,7 @@
 //! GPU context: adapter selection, device creation with the features and limits we use,
 //! buffer helpers and a pipeline cache keyed by (shader, entry point).
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
 use std::collections::HashMap;
 use std::sync::Mutex;
 use wgpu::util::DeviceExt;
@@ -129,6 +129,9 @@ impl Gpu {
         }
     }
 
+    /// Storage buffers per shader stage that the kernels need (project_backward: 21).
+    pub const MIN_STORAGE_BUFFERS: u32 = 21;
+
     /// Opens the adapter named by `wanted` (substring, case-insensitive), else `GSD_ADAPTER`,
     /// else the highest-performance one.
     pub fn new(wanted: Option<&str>) -> Result<Gpu> {
@@ -147,6 +150,14 @@ impl Gpu {
         let required_features = features & wanted_features;
         // Ask for everything the adapter offers: buffer sizes and workgroup memory matter.
         let required_limits = adapter.limits();
+        // the projection backward binds the most storage buffers (shaders/render/project.wgsl)
+        ensure!(
+            required_limits.max_storage_buffers_per_shader_stage >= Self::MIN_STORAGE_BUFFERS,
+            "adapter {} offers {} storage buffers per shader stage; gsd's kernels need {}",
+            ainfo.name,
+            required_limits.max_storage_buffers_per_shader_stage,
+            Self::MIN_STORAGE_BUFFERS
+        );
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("gsd"),
             required_features,

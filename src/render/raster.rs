@@ -46,6 +46,8 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
 /// Bytes of the per-intersection partial sums written by the backward compositing kernel
 /// (ten floats as three vec4: `NQV` in rasterize.wgsl).
 const ISECT_GRAD_BYTES: u64 = 48;
+/// Intersection slots per thread of the per-Gaussian sums (`SEG` in rasterize.wgsl).
+const SEG: u64 = 32;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -233,6 +235,7 @@ struct Pipelines {
     tile_ranges: wgpu::ComputePipeline,
     rasterize_forward: wgpu::ComputePipeline,
     rasterize_backward: wgpu::ComputePipeline,
+    sum_segments: wgpu::ComputePipeline,
 }
 
 /// Wall time per pass, measured by submitting and waiting after each one (profiling only:
@@ -338,6 +341,11 @@ impl Rasterizer {
                 tile_ranges: gpu.pipeline("render/bin", &bin, "tile_ranges"),
                 rasterize_forward: gpu.pipeline(&raster_name, &raster_src, fwd),
                 rasterize_backward: gpu.pipeline(&raster_name, &raster_src, bwd),
+                sum_segments: gpu.pipeline(
+                    "render/rasterize",
+                    &format!("{COMMON}\n{RASTERIZE}"),
+                    "sum_segments",
+                ),
             }
         })
     }
@@ -688,6 +696,10 @@ impl Rasterizer {
                 )
             })
             .collect();
+        // head and tail run sums of each block of SEG slots (sum_segments)
+        let blocks = m.div_ceil(SEG).max(1);
+        let seg_head = gpu.buffer("seg_head", ISECT_GRAD_BYTES * blocks);
+        let seg_tail = gpu.buffer("seg_tail", ISECT_GRAD_BYTES * blocks);
         let pl = self.pipelines(gpu);
         let (raster, project) = (&pl.rasterize_backward, &pl.project_backward);
 
@@ -715,8 +727,25 @@ impl Rasterizer {
                 ],
                 tiles,
             );
+            self.mark(gpu, &mut enc, "rasterize_backward");
+            dispatch(
+                gpu,
+                &mut enc,
+                &pl.sum_segments,
+                &[
+                    (0, frame.global.as_entire_binding()),
+                    (3, frame.isect_gauss.as_entire_binding()),
+                    (11, isect_grads[0].as_entire_binding()),
+                    (14, isect_grads[1].as_entire_binding()),
+                    (15, isect_grads[2].as_entire_binding()),
+                    (16, isect_grads[3].as_entire_binding()),
+                    (17, seg_head.as_entire_binding()),
+                    (18, seg_tail.as_entire_binding()),
+                ],
+                (blocks as u32).div_ceil(64),
+            );
+            self.mark(gpu, &mut enc, "sum_segments");
         }
-        self.mark(gpu, &mut enc, "rasterize_backward");
         let k3 = 12 * splats.coeffs() as u64;
         for (&(off, cnt), pb) in self.chunks(gpu, splats).iter().zip(&frame.params) {
             let (o, c) = (off as u64, cnt as u64);
@@ -738,6 +767,8 @@ impl Rasterizer {
                     (21, isect_grads[1].as_entire_binding()),
                     (22, isect_grads[2].as_entire_binding()),
                     (23, isect_grads[3].as_entire_binding()),
+                    (25, seg_head.as_entire_binding()),
+                    (26, seg_tail.as_entire_binding()),
                     (13, slice(&grads.means, 12 * o, 12 * c)),
                     (14, slice(&grads.log_scales, 12 * o, 12 * c)),
                     (15, slice(&grads.quats, 16 * o, 16 * c)),
