@@ -29,6 +29,9 @@ struct Params {
 // exactly by intersecting its 16-px tile rectangle with an opacity-aware bounding box.
 const TILE: u32 = 16u;
 const RTILE: u32 = 8u;
+// Intersection slots per thread of the per-Gaussian gradient sums (rasterize.wgsl,
+// sum_segments; read back in project_backward; `SEG` in raster.rs).
+const SEG: u32 = 32u;
 const ALPHA_MAX: f32 = 0.99;
 const ALPHA_MIN: f32 = 0.00392156862745098; // 1/255
 const T_MIN: f32 = 1e-4;

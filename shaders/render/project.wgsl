@@ -226,8 +226,6 @@ struct IsectGrad {
     c: vec2<f32>,
 }
 
-const SEG: u32 = 32u; // as in rasterize.wgsl
-
 // The ten partial sums of intersection slot k (which of the four parts holds it: P.flags.w).
 fn load_isect_grad(k: u32) -> IsectGrad {
     let o = 3u * (k % P.flags.w);

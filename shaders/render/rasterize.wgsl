@@ -66,9 +66,6 @@ fn read_grad(slot: u32, v: u32) -> vec4<f32> {
     }
 }
 
-// Slots per thread of sum_segments (project.wgsl has the same constant).
-const SEG: u32 = 32u;
-
 // Stores the sums of run [start, end) of one Gaussian's slots, which lies in block b of SEG
 // slots: at slot start (the whole segment when it starts and ends in this block), and as the
 // block's head (first run) and/or tail (last run), which project_backward adds up for

@@ -46,7 +46,7 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
 /// Bytes of the per-intersection partial sums written by the backward compositing kernel
 /// (ten floats as three vec4: `NQV` in rasterize.wgsl).
 const ISECT_GRAD_BYTES: u64 = 48;
-/// Intersection slots per thread of the per-Gaussian sums (`SEG` in rasterize.wgsl).
+/// Intersection slots per thread of the per-Gaussian sums (`SEG` in common.wgsl).
 const SEG: u64 = 32;
 
 #[repr(C)]
