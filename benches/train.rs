@@ -4,8 +4,10 @@
 //! $GSD_DATA/llff/fern, else ../shared/data/llff/fern; without it the synthetic scene is used.
 //! With GSD_BENCH_CKPT=RUN/ckpt_STEP.safetensors it instead resumes that checkpoint (a model
 //! at a later, larger state) and prints `train_ckpt … ms_per_step=… gaussians=…` and the
-//! per-phase profile, once as the run was configured and once per GSD_BENCH_SET entry
-//! (`;`-separated `key=value` overrides, e.g. `binocular.weight=1`), in the same process.
+//! per-phase profile, once as the run was configured and once per GSD_BENCH_SET entry, in the
+//! same process: entries are `;`-separated, each a `,`-separated list of `key=value` overrides
+//! (e.g. `binocular.weight=1;drop.rate=0.1,drop.schedule=constant`). A run with monocular depth
+//! maps (RUN/mono_depth) gets them, so its depth loss is timed too.
 
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::RunInfo;
@@ -58,16 +60,19 @@ fn profile(t: &mut Trainer, steps: u32) -> String {
     phases.join(" ")
 }
 
-/// Resumes `ckpt`, applies `set`, runs 3 warm-up steps and `steps` profiled ones.
+/// Resumes `ckpt`, applies the `,`-separated overrides in `set`, runs 3 warm-up steps and
+/// `steps` timed ones, then `steps` profiled ones.
 fn bench_checkpoint(gpu: &Gpu, ckpt: &std::path::Path, set: &str, steps: u32) {
     let mut c = gsd::train::checkpoint::load(ckpt).expect("checkpoint loads");
     c.config.test_every = 0;
-    for kv in set.split(';').filter(|s| !s.is_empty()) {
+    for kv in set.split(',').filter(|s| !s.is_empty()) {
         c.config.set(kv).expect("GSD_BENCH_SET entry");
     }
     let scene = trainer::load_scene(gpu, &c.run, &c.config).expect("scene loads");
     let split = trainer::split(&scene, &c.run).expect("split");
     let mut t = Trainer::from_checkpoint(gpu, scene, split, &c).expect("trainer");
+    let run_dir = ckpt.parent().expect("checkpoint inside a run directory");
+    trainer::attach_mono_depth(&mut t, run_dir, true).expect("monocular depth maps");
     let ms = 1e3 * timed_steps(gpu, &mut t, 3, steps) / steps as f64;
     let phases = profile(&mut t, steps);
     println!(

@@ -891,7 +891,7 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
 
 /// Loads the run's monocular depth maps: a new run converts `depth.maps` (`--mono-depth`) into
 /// RUN/mono_depth, a resumed one reads that copy.
-fn attach_mono_depth(trainer: &mut Trainer, out: &Path, resumed: bool) -> Result<()> {
+pub fn attach_mono_depth(trainer: &mut Trainer, out: &Path, resumed: bool) -> Result<()> {
     let cache = out.join(mono_depth::CACHE_DIR);
     let d = &trainer.cfg.depth;
     if d.maps.is_none() && d.weight == 0.0 {
