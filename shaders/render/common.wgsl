@@ -32,6 +32,10 @@ const RTILE: u32 = 8u;
 // Intersection slots per thread of the per-Gaussian gradient sums (rasterize.wgsl,
 // sum_segments; read back in project_backward; `SEG` in raster.rs).
 const SEG: u32 = 32u;
+// vec4 per intersection slot of those sums (ten floats, the last two lanes zero): a vector store
+// or load is one access where ten scalars are ten (on CPU adapters each access is a loop over
+// lanes). `ISECT_GRAD_BYTES` in raster.rs is NQV * 16.
+const NQV: u32 = 3u;
 const ALPHA_MAX: f32 = 0.99;
 const ALPHA_MIN: f32 = 0.00392156862745098; // 1/255
 const T_MIN: f32 = 1e-4;

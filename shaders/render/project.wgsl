@@ -228,7 +228,7 @@ struct IsectGrad {
 
 // The ten partial sums of intersection slot k (which of the four parts holds it: P.flags.w).
 fn load_isect_grad(k: u32) -> IsectGrad {
-    let o = 3u * (k % P.flags.w);
+    let o = NQV * (k % P.flags.w);
     var g: IsectGrad;
     switch k / P.flags.w {
         case 0u: { g = IsectGrad(isect_grads0[o], isect_grads0[o + 1u], isect_grads0[o + 2u].xy); }
@@ -287,13 +287,13 @@ fn project_backward(
             sb = p.b;
             sc = p.c;
         } else {
-            sa = seg_tail[3u * b0];
-            sb = seg_tail[3u * b0 + 1u];
-            sc = seg_tail[3u * b0 + 2u].xy;
+            sa = seg_tail[NQV * b0];
+            sb = seg_tail[NQV * b0 + 1u];
+            sc = seg_tail[NQV * b0 + 2u].xy;
             for (var b = b0 + 1u; b <= b1; b++) {
-                sa += seg_head[3u * b];
-                sb += seg_head[3u * b + 1u];
-                sc += seg_head[3u * b + 2u].xy;
+                sa += seg_head[NQV * b];
+                sb += seg_head[NQV * b + 1u];
+                sc += seg_head[NQV * b + 2u].xy;
             }
         }
     }

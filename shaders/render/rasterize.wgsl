@@ -32,9 +32,7 @@ const NPIX: u32 = 64u; // pixels (= threads) per tile
 // Σw·∂L/∂depth, with s = e^−σ·∂L/∂α (0 where α is clamped) and w = α·T. Everything the
 // projection backward needs is linear in these, so per-tile sums simply add up per Gaussian.
 const NQ: u32 = 10u;
-// They are stored as three vec4 in that order, the last two lanes zero: a vector store or load
-// is one access where ten scalars are ten (on CPU adapters each access is a loop over lanes).
-const NQV: u32 = 3u;
+// They are stored as NQV (common.wgsl) vec4 in that order, the last two lanes zero.
 
 // (alpha, e^−σ) of splat (xy, conic, opacity) at pixel centre pc; alpha = 0 when skipped.
 fn splat_alpha(xy: vec2<f32>, conic: vec3<f32>, opac: f32, pc: vec2<f32>) -> vec2<f32> {

@@ -44,7 +44,7 @@ pub fn shader_sources() -> Vec<(&'static str, String)> {
 }
 
 /// Bytes of the per-intersection partial sums written by the backward compositing kernel
-/// (ten floats as three vec4: `NQV` in rasterize.wgsl).
+/// (ten floats as three vec4: `NQV` in common.wgsl).
 const ISECT_GRAD_BYTES: u64 = 48;
 /// Intersection slots per thread of the per-Gaussian sums (`SEG` in common.wgsl).
 const SEG: u64 = 32;
