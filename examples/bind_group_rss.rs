@@ -1,10 +1,14 @@
 //! Diagnostic: process memory while a loop creates and drops (a) storage buffers, (b) bind
-//! groups (each with a fresh storage and uniform buffer), (c) dispatches with one fixed bind
+//! groups (each with a fresh storage and parameter buffer), (c) dispatches with one fixed bind
 //! group, and (d) renders of the synthetic scene's ground truth; every round ends with a
-//! submit and a wait. On Mesa lavapipe (22.3, wgpu 30.0.2) (a), (b) and (c) stay flat while (d)
-//! grows by ~0.3 MB per render. valgrind's massif puts that memory inside the driver, allocated
-//! on lavapipe's queue thread, not in wgpu. (Without a submit, `queue.write_buffer` staging
-//! memory piles up until the next submit, which once made (b) look like the culprit.)
+//! submit and a wait. On Mesa lavapipe (22.3, wgpu 30.0.2) all four stay flat. (d) grew by
+//! ~0.3 MB per render (85 -> 417 MiB over 1000) while the kernels read their parameters from
+//! uniform buffers; valgrind's massif put that memory inside the driver, allocated with NIR's
+//! ralloc on lavapipe's queue thread. Lavapipe specialises a kernel on the values of uniforms
+//! that decide branches or loop bounds and keeps the variants; with the parameters in storage
+//! buffers ([`gsd::gpu::Gpu::params`]) the same renders stay at ~128 MiB. (Without a submit,
+//! `queue.write_buffer` staging memory piles up until the next submit, which once made (b)
+//! look like the culprit.)
 //! Run: `cargo run --release --example bind_group_rss [buffers|bind_groups|dispatch|render]`.
 
 use gsd::gpu::Gpu;
@@ -38,7 +42,7 @@ fn main() -> anyhow::Result<()> {
     let cam = gsd::scene::synthetic::cameras()[0];
     let rast = Rasterizer::new(&gpu);
     let fixed_b = gpu.buffer("x", 80_000);
-    let fixed_u = gpu.uniform("u", &[0u32; 4]);
+    let fixed_u = gpu.params("u", &[0u32; 4]);
     let start = rss_mib();
     let rounds = 1000;
     for i in 1..=rounds {
@@ -51,7 +55,7 @@ fn main() -> anyhow::Result<()> {
             "bind_groups" => {
                 for _ in 0..50 {
                     let b = gpu.buffer("x", 80_000);
-                    let u = gpu.uniform("u", &[0u32; 4]);
+                    let u = gpu.params("u", &[0u32; 4]);
                     drop(gpu.bind(
                         &probe,
                         &[(0, u.as_entire_binding()), (1, b.as_entire_binding())],

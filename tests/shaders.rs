@@ -5,6 +5,15 @@
 fn validate(name: &str, src: &str) -> u32 {
     let module = naga::front::wgsl::parse_str(src)
         .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
+    // Parameters live in storage buffers (Gpu::params says why: lavapipe recompiles kernels
+    // per uniform value and keeps every variant).
+    for (_, g) in module.global_variables.iter() {
+        assert!(
+            g.space != naga::AddressSpace::Uniform,
+            "{name}: {:?} is a uniform buffer; bind parameters as var<storage, read>",
+            g.name
+        );
+    }
     let mut v = naga::valid::Validator::new(
         naga::valid::ValidationFlags::all(),
         naga::valid::Capabilities::all(),

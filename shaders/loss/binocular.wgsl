@@ -14,7 +14,7 @@ struct Params {
     coef: vec4<f32>,
 }
 
-@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(0) var<storage, read> P: Params;
 // train view: alpha-weighted depth Σwz [H*W] and RGBA [H*W*4] (alpha in channel 3)
 @group(0) @binding(1) var<storage, read> depth_l: array<f32>;
 @group(0) @binding(2) var<storage, read> img_l: array<f32>;

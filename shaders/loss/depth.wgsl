@@ -19,7 +19,7 @@ struct DepthParams {
     coef: vec4<f32>,
 }
 
-@group(0) @binding(0) var<uniform> P: DepthParams;
+@group(0) @binding(0) var<storage, read> P: DepthParams;
 // [H*W] Σ wᵢzᵢ
 @group(0) @binding(1) var<storage, read> depth_raw: array<f32>;
 // [H*W*4] rgb + alpha

@@ -26,7 +26,7 @@ struct LossParams {
     win: array<vec4<f32>, 3>,
 }
 
-@group(0) @binding(0) var<uniform> P: LossParams;
+@group(0) @binding(0) var<storage, read> P: LossParams;
 // [H*W] rendered rgb + alpha (alpha ignored)
 @group(0) @binding(1) var<storage, read> pred: array<vec4<f32>>;
 // [H*W] target rgb (4th channel ignored)
@@ -64,8 +64,19 @@ const ACTIVE: u32 = 256u;
 // invocations per workgroup: max(ACTIVE, 32)
 const WG: u32 = 256u;
 
+// The window and image size, copied out of the parameter buffer once per invocation
+// (load_params): the blurs read them for every tap and pixel, and private values are
+// registers where a storage read is a load.
+var<private> taps: array<f32, 12>;
+var<private> size: vec2<i32>;
+
+fn load_params() {
+    for (var k = 0u; k < 12u; k++) { taps[k] = P.win[k / 4u][k % 4u]; }
+    size = vec2<i32>(P.dims.xy);
+}
+
 fn tap(k: u32) -> f32 {
-    return P.win[k / 4u][k % 4u];
+    return taps[k];
 }
 
 fn linear_group(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
@@ -74,8 +85,8 @@ fn linear_group(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 
 // Index of image pixel (gx, gy), or -1 outside the image (zero padding).
 fn pixel_at(gx: i32, gy: i32) -> i32 {
-    if (gx < 0 || gy < 0 || gx >= i32(P.dims.x) || gy >= i32(P.dims.y)) { return -1; }
-    return gy * i32(P.dims.x) + gx;
+    if (gx < 0 || gy < 0 || gx >= size.x || gy >= size.y) { return -1; }
+    return gy * size.x + gx;
 }
 
 fn load_x(gx: i32, gy: i32) -> vec3<f32> {
@@ -257,6 +268,7 @@ fn ssim_forward(
 ) {
     let tile = linear_group(wid, nwg);
     if (tile >= P.dims.w) { return; }
+    load_params();
     let ox = (tile % P.dims.z) * T;
     let oy = (tile / P.dims.z) * T;
     // run i: halo row i / RUNS, output columns (i % RUNS) * L ..+ L
@@ -346,6 +358,7 @@ fn ssim_backward(
 ) {
     let tile = linear_group(wid, nwg);
     if (tile >= P.dims.w) { return; }
+    load_params();
     let ox = (tile % P.dims.z) * T;
     let oy = (tile / P.dims.z) * T;
     let lambda = P.coef.x;

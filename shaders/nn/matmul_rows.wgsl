@@ -33,7 +33,7 @@ struct Params {
     _pad: vec2<u32>,
 }
 
-@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<storage, read> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b: array<vec4<BT>>;
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;

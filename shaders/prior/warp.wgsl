@@ -21,7 +21,7 @@ struct WarpParams {
     misc: vec4<f32>,
 }
 
-@group(0) @binding(0) var<uniform> P: WarpParams;
+@group(0) @binding(0) var<storage, read> P: WarpParams;
 // [Hs*Ws] source depth (≤ 0 or non-finite: no depth)
 @group(0) @binding(1) var<storage, read> src_depth: array<f32>;
 // [Ht*Wt] z-buffer of depth bit patterns

@@ -1,7 +1,7 @@
 // Tile binning: per-Gaussian tile counts in depth order, emission of (tile, slot) keys and the
 // per-tile ranges of the sorted intersection list.
 
-@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(0) var<storage, read> P: Params;
 @group(0) @binding(1) var<storage, read> tiles_hit: array<u32>;
 // Gaussian ids sorted by depth
 @group(0) @binding(2) var<storage, read> depth_vals: array<u32>;

@@ -1,7 +1,7 @@
 // Per-Gaussian projection (EWA splatting, 3DGS/gsplat conventions) and its backward.
 // Inputs are bound per chunk of Gaussians (index i); per-Gaussian outputs are global (index g).
 
-@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(0) var<storage, read> P: Params;
 @group(0) @binding(1) var<storage, read> means: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;
 @group(0) @binding(3) var<storage, read> quats: array<f32>;

@@ -1,7 +1,7 @@
 // Per-tile front-to-back compositing of the depth-sorted splats on 8×8-pixel tiles, and its
 // backward (portable shared-memory reduction; rasterize_subgroup.wgsl has the faster one).
 
-@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(0) var<storage, read> P: Params;
 @group(0) @binding(1) var<storage, read> proj: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> isect_vals: array<u32>;
 @group(0) @binding(3) var<storage, read> isect_gauss: array<u32>;

@@ -44,7 +44,7 @@ struct ScanParams {
 
 // ---- bindings (each entry point uses a contiguous range starting at 0) ----
 
-@group(0) @binding(0) var<uniform> sp: SortParams;
+@group(0) @binding(0) var<storage, read> sp: SortParams;
 @group(0) @binding(1) var<storage, read> keys_in: array<u32>;
 // sort_hist
 @group(0) @binding(2) var<storage, read_write> hist_out: array<u32>;
@@ -56,7 +56,7 @@ struct ScanParams {
 @group(0) @binding(5) var<storage, read_write> keys_out: array<u32>;
 @group(0) @binding(6) var<storage, read_write> vals_out: array<u32>;
 
-@group(0) @binding(0) var<uniform> cp: ScanParams;
+@group(0) @binding(0) var<storage, read> cp: ScanParams;
 @group(0) @binding(1) var<storage, read> scan_in: array<u32>;
 // scan_reduce
 @group(0) @binding(2) var<storage, read_write> scan_partials: array<u32>;

@@ -34,7 +34,7 @@ struct AdamParams {
     _pad2: u32,
 }
 
-@group(0) @binding(0) var<uniform> P: AdamParams;
+@group(0) @binding(0) var<storage, read> P: AdamParams;
 @group(0) @binding(1) var<storage, read_write> param: array<f32>;
 @group(0) @binding(2) var<storage, read> grad: array<f32>;
 @group(0) @binding(3) var<storage, read_write> exp_avg: array<f32>;

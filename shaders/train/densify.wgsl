@@ -45,7 +45,7 @@ const ORIGINAL: u32 = 0u;
 const COPY: u32 = 1u;
 const CHILD: u32 = 2u;
 
-@group(0) @binding(0) var<uniform> C: Cfg;
+@group(0) @binding(0) var<storage, read> C: Cfg;
 // per Gaussian: Σ‖∂L/∂mean2d‖, times visible, max 2D radius (px)
 @group(0) @binding(1) var<storage, read> stats: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;

@@ -17,7 +17,7 @@ struct Reg {
     one_minus_f: f32,
 }
 
-@group(0) @binding(0) var<uniform> R: Reg;
+@group(0) @binding(0) var<storage, read> R: Reg;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(2) var<storage, read> src: array<f32>;
 

@@ -129,8 +129,9 @@ impl Gpu {
         }
     }
 
-    /// Storage buffers per shader stage that the kernels need (project_backward: 21).
-    pub const MIN_STORAGE_BUFFERS: u32 = 21;
+    /// Storage buffers per shader stage that the kernels need (project_backward: 22, its
+    /// parameters included).
+    pub const MIN_STORAGE_BUFFERS: u32 = 22;
 
     /// Opens the adapter named by `wanted` (substring, case-insensitive), else `GSD_ADAPTER`,
     /// else the highest-performance one.
@@ -259,13 +260,18 @@ impl Gpu {
             })
     }
 
-    /// A uniform buffer holding `data`.
-    pub fn uniform<T: bytemuck::Pod>(&self, label: &str, data: &T) -> wgpu::Buffer {
+    /// A kernel-parameter buffer holding `data`, bound as `var<storage, read>` at binding 0.
+    ///
+    /// Not a uniform buffer: Mesa's lavapipe recompiles a kernel for the values of any uniform
+    /// that decides a branch or a loop bound and keeps every variant, so a long run's memory
+    /// grew by ~0.3 MB per render (examples/bind_group_rss.rs measures it). Storage reads are
+    /// not inlined, and cost the same on GPUs: the parameters are read a few times per thread.
+    pub fn params<T: bytemuck::Pod>(&self, label: &str, data: &T) -> wgpu::Buffer {
         self.device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some(label),
                 contents: bytemuck::bytes_of(data),
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             })
     }
 

@@ -123,7 +123,7 @@ impl BinocularLoss {
             dims: [w, h, 0, 0],
             coef: [p.fb, p.weight / (3.0 * px as f32), p.alpha_min, 0.0],
         };
-        let u = gpu.uniform("bino_params", &params);
+        let u = gpu.params("bino_params", &params);
         dispatch(
             gpu,
             enc,

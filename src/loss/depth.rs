@@ -172,7 +172,7 @@ impl DepthLoss {
         );
         gpu.check_binding("the depth loss gradient", 16 * px)?;
         let groups = px.div_ceil(WG as u64) as u32;
-        let params = gpu.uniform(
+        let params = gpu.params(
             "depth_loss_params",
             &params(w, h, groups, mask.is_some(), cfg),
         );

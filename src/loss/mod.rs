@@ -258,7 +258,7 @@ impl PhotometricLoss {
         gpu.check_binding("the loss gradient", 16 * pixels)?;
         let tiles_x = w.div_ceil(self.tile);
         let tiles = tiles_x * h.div_ceil(self.tile);
-        let params = gpu.uniform("loss_params", &params(w, h, tiles_x, tiles, lambda));
+        let params = gpu.params("loss_params", &params(w, h, tiles_x, tiles, lambda));
         let mut scratch = self.scratch.lock().unwrap();
         if !matches!(&*scratch, Some(s) if s.width == w && s.height == h) {
             *scratch = Some(Scratch {

@@ -80,7 +80,7 @@ impl Ctx {
     }
 
     pub fn with_options(gpu: Arc<Gpu>, opts: CtxOptions) -> Ctx {
-        let align = gpu.device.limits().min_uniform_buffer_offset_alignment as u64;
+        let align = gpu.device.limits().min_storage_buffer_offset_alignment as u64;
         let f16 = opts.f16 && gpu.info.f16;
         Ctx {
             pool: Pool::new(gpu.device.clone()),
@@ -298,7 +298,7 @@ impl Ctx {
         p
     }
 
-    /// Records one dispatch: binding 0 is a uniform holding `params`, `bufs` are (binding,
+    /// Records one dispatch: binding 0 holds `params` (see [`Gpu::params`]), `bufs` are (binding,
     /// buffer) pairs (an entry point's layout holds only the bindings it uses); `groups` workgroups in a grid that respects the per-dimension limit.
     pub(crate) fn dispatch(
         &self,
@@ -341,7 +341,7 @@ impl Ctx {
             let b = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("nn params"),
                 size: ARENA_CHUNK,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
             a.chunks.push(b);

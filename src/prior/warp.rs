@@ -88,7 +88,7 @@ impl DepthWarp {
         let mut p: Params = bytemuck::Zeroable::zeroed();
         p.dims = [width, height, width, height];
         p.misc[1] = alpha_min;
-        let params = gpu.uniform("warp_params", &p);
+        let params = gpu.params("warp_params", &p);
         let out = gpu.buffer("normalised_depth", 4 * px);
         dispatch(
             gpu,
@@ -125,7 +125,7 @@ impl DepthWarp {
             src.height
         );
         gpu.check_binding("the warped depth", 4 * dst_px)?;
-        let params = gpu.uniform("warp_params", &warp_params(src, dst));
+        let params = gpu.params("warp_params", &warp_params(src, dst));
         let zbuf = gpu.buffer("warp_zbuf", 4 * dst_px);
         let out = WarpedDepth {
             depth: gpu.buffer("warped_depth", 4 * dst_px),

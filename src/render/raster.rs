@@ -508,10 +508,10 @@ impl Rasterizer {
         let chunks = self.chunks(gpu, splats);
         let params: Vec<Buffer> = chunks
             .iter()
-            .map(|&c| gpu.uniform("params", &self.params(gpu, cam, s, splats, c, has_mult)))
+            .map(|&c| gpu.params("params", &self.params(gpu, cam, s, splats, c, has_mult)))
             .collect();
         let mut gp = self.params(gpu, cam, s, splats, (0, splats.n), has_mult);
-        let global = gpu.uniform("params_global", &gp);
+        let global = gpu.params("params_global", &gp);
 
         let proj = gpu.buffer("proj", 48 * n);
         let tiles_hit = gpu.buffer("tiles_hit", 4 * n);

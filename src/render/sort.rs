@@ -57,7 +57,7 @@ fn params<const N: usize>(gpu: &Gpu, p: [u32; N]) -> wgpu::Buffer {
         .create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("sort params"),
             contents: bytemuck::cast_slice(&p),
-            usage: wgpu::BufferUsages::UNIFORM,
+            usage: wgpu::BufferUsages::STORAGE,
         })
 }
 

@@ -132,7 +132,7 @@ fn plan(gpu: &Gpu, splats: &GpuSplats, stats: &Buffer, cfg: &Cfg) -> Plan {
         actions: gpu.buffer("densify_actions", 4 * n as u64),
         totals: gpu.buffer("densify_totals", 12),
     };
-    let u = gpu.uniform("densify_cfg", cfg);
+    let u = gpu.params("densify_cfg", cfg);
     let mut enc = gpu.device.create_command_encoder(&Default::default());
     dispatch(
         gpu,
@@ -165,7 +165,7 @@ fn expand(gpu: &Gpu, enc: &mut wgpu::CommandEncoder, plan: &Plan, cfg: &Cfg, n_o
         src: gpu.buffer("densify_src", 4 * n_out as u64),
         role: gpu.buffer("densify_role", 4 * n_out as u64),
     };
-    let u = gpu.uniform("densify_cfg", cfg);
+    let u = gpu.params("densify_cfg", cfg);
     dispatch(
         gpu,
         enc,
@@ -281,7 +281,7 @@ impl Gatherer<'_> {
                 shift,
                 ..self.cfg
             };
-            let u = self.gpu.uniform("densify_cfg", &cfg);
+            let u = self.gpu.params("densify_cfg", &cfg);
             let parents = (c.p1 - c.p0) as u64;
             let mut bindings = vec![
                 (0, u.as_entire_binding()),
@@ -427,7 +427,7 @@ pub fn reset_opacity(
         max_logit: (p / (1.0 - p)).ln() as f32,
         ..Default::default()
     };
-    let u = gpu.uniform("densify_cfg", &c);
+    let u = gpu.params("densify_cfg", &c);
     if splats.n > 0 {
         dispatch(
             gpu,

@@ -282,7 +282,7 @@ impl Adam {
             let len = chunk.min(g.len - start);
             let whole = len / 4 * 4;
             if whole > 0 {
-                let u = gpu.uniform("adam_params", &params(whole / 4, 0, 0));
+                let u = gpu.params("adam_params", &params(whole / 4, 0, 0));
                 dispatch(
                     gpu,
                     enc,
@@ -302,7 +302,7 @@ impl Adam {
                 let first = start + whole;
                 let base = first / 64 * 64;
                 let n = start + len - base;
-                let u = gpu.uniform(
+                let u = gpu.params(
                     "adam_params",
                     &params(n, first - base, (base - start) % g.period as u64),
                 );

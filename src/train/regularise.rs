@@ -136,7 +136,7 @@ impl Regularisers {
                 n: n as u32,
                 ..Default::default()
             };
-            let u = gpu.uniform("regularise", &r);
+            let u = gpu.params("regularise", &r);
             let part = |b| {
                 wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: b,
@@ -168,7 +168,7 @@ impl Regularisers {
         if r.n == 0 {
             return;
         }
-        let u = gpu.uniform("regularise", r);
+        let u = gpu.params("regularise", r);
         let mut bindings = vec![(0, u.as_entire_binding()), (1, dst.as_entire_binding())];
         if let Some(s) = src {
             bindings.push((2, s.as_entire_binding()));
