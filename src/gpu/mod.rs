@@ -262,10 +262,12 @@ impl Gpu {
 
     /// A kernel-parameter buffer holding `data`, bound as `var<storage, read>` at binding 0.
     ///
-    /// Not a uniform buffer: Mesa's lavapipe recompiles a kernel for the values of any uniform
-    /// that decides a branch or a loop bound and keeps every variant, so a long run's memory
+    /// Not a uniform buffer: Mesa's lavapipe specialises a kernel on the values of uniforms
+    /// that decide a branch or a loop bound and keeps the variants, so a long run's memory
     /// grew by ~0.3 MB per render (examples/bind_group_rss.rs measures it). Storage reads are
-    /// not inlined, and cost the same on GPUs: the parameters are read a few times per thread.
+    /// not specialised. A kernel reads its few parameters once or twice per thread (ssim.wgsl
+    /// copies the ones its inner loops need into registers), so the load costs little on any
+    /// device; on lavapipe whole steps take the same time either way.
     pub fn params<T: bytemuck::Pod>(&self, label: &str, data: &T) -> wgpu::Buffer {
         self.device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {

@@ -17,7 +17,6 @@
 
 use crate::gpu::Gpu;
 use std::sync::Mutex;
-use wgpu::util::DeviceExt;
 
 /// Dispatch with the resources bound at bindings 0, 1, 2, … in order.
 fn dispatch(
@@ -51,14 +50,9 @@ const CPU_SORT8_ITEMS: u32 = 512;
 const GPU_SCAN_ITEMS: u32 = 16;
 const GPU_SORT4_ITEMS: u32 = 8;
 
-/// A small uniform buffer of `u32` parameters for one dispatch.
+/// The `u32` parameters of one dispatch ([`Gpu::params`]).
 fn params<const N: usize>(gpu: &Gpu, p: [u32; N]) -> wgpu::Buffer {
-    gpu.device
-        .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("sort params"),
-            contents: bytemuck::cast_slice(&p),
-            usage: wgpu::BufferUsages::STORAGE,
-        })
+    gpu.params("sort params", &p)
 }
 
 /// Returns `slot`, replaced by a fresh buffer of `words` u32s if it is missing or smaller.
