@@ -6,7 +6,7 @@
 //! uniform buffers; valgrind's massif put that memory inside the driver, allocated with NIR's
 //! ralloc on lavapipe's queue thread. Lavapipe specialises a kernel on the values of uniforms
 //! that decide branches or loop bounds and keeps the variants; with the parameters in storage
-//! buffers ([`gsd::gpu::Gpu::params`]) the same renders stay at ~128 MiB. (Without a submit,
+//! buffers ([`gsd::gpu::Gpu::params`]) the same renders go 84 -> 104 MiB. (Without a submit,
 //! `queue.write_buffer` staging memory piles up until the next submit, which once made (b)
 //! look like the culprit.)
 //! Run: `cargo run --release --example bind_group_rss [buffers|bind_groups|dispatch|render]`.
