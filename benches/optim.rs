@@ -6,9 +6,9 @@
 use gsd::gpu::Gpu;
 use gsd::render::raster::{GpuGrads, GpuSplats};
 use gsd::rng::Rng;
-use gsd::splat::densify::{densify_and_prune, DensifyConfig};
 use gsd::splat::{sh_coeffs, Splats};
 use gsd::train::adam::{Adam, LearningRates};
+use gsd::train::densify::{densify_and_prune, DensifyConfig};
 use std::time::Instant;
 
 /// Process CPU time (user + system, all threads: lavapipe's workers included) in ms, from

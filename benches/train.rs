@@ -12,7 +12,8 @@
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::RunInfo;
 use gsd::train::config::TrainConfig;
-use gsd::train::trainer::{self, Trainer};
+use gsd::train::run;
+use gsd::train::trainer::Trainer;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -68,11 +69,11 @@ fn bench_checkpoint(gpu: &Gpu, ckpt: &std::path::Path, set: &str, steps: u32) {
     for kv in set.split(',').filter(|s| !s.is_empty()) {
         c.config.set(kv).expect("GSD_BENCH_SET entry");
     }
-    let scene = trainer::load_scene(gpu, &c.run, &c.config).expect("scene loads");
-    let split = trainer::split(&scene, &c.run).expect("split");
+    let scene = run::load_scene(gpu, &c.run, &c.config).expect("scene loads");
+    let split = run::split(&scene, &c.run).expect("split");
     let mut t = Trainer::from_checkpoint(gpu, scene, split, &c).expect("trainer");
     let run_dir = ckpt.parent().expect("checkpoint inside a run directory");
-    trainer::attach_mono_depth(&mut t, run_dir, true).expect("monocular depth maps");
+    run::attach_mono_depth(&mut t, run_dir, true).expect("monocular depth maps");
     let ms = 1e3 * timed_steps(gpu, &mut t, 3, steps) / steps as f64;
     let phases = profile(&mut t, steps);
     println!(
@@ -115,8 +116,8 @@ fn main() {
         scene: scene_arg,
         views: "3".into(),
     };
-    let scene = trainer::load_scene(&gpu, &run, &cfg).expect("scene loads");
-    let split = trainer::split(&scene, &run).expect("split");
+    let scene = run::load_scene(&gpu, &run, &cfg).expect("scene loads");
+    let split = run::split(&scene, &run).expect("split");
     let mut t = Trainer::new(&gpu, scene, split, cfg).expect("trainer");
     let secs = timed_steps(&gpu, &mut t, warmup, steps);
     println!(

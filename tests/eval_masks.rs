@@ -3,7 +3,8 @@
 //! onto white, against a float64 computation; masks read from a folder, resized by a whole
 //! factor or refused, and a missing mask named.
 
-use gsd::eval::metrics::{composite_on_white, load_mask, score_masked};
+use gsd::eval::metrics::{composite_on_white, load_mask};
+use gsd::loss::score::score_masked;
 use gsd::loss::ssim_skimage;
 use gsd::render::camera::Camera;
 use gsd::scene::{Subset, View};

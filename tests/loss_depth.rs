@@ -95,10 +95,11 @@ fn run(gpu: &Gpu, c: &Case, masked: bool, cfg: &DepthLossConfig) -> GpuResult {
 
 fn configs() -> Vec<DepthLossConfig> {
     let mut v = vec![];
-    for space in [DepthSpace::Normalised { alpha_min: 0.5 }, DepthSpace::Raw] {
+    for space in [DepthSpace::Normalised, DepthSpace::Raw] {
         for mono in [MonoDepth::AsGiven, MonoDepth::Negated, MonoDepth::Inverse] {
             v.push(DepthLossConfig {
                 space,
+                alpha_min: 0.5,
                 mono,
                 weight: 0.7,
             });
@@ -232,6 +233,7 @@ fn perfect_correlation_and_degenerate_maps() {
         space: DepthSpace::Raw,
         mono: MonoDepth::AsGiven,
         weight: 1.0,
+        ..Default::default()
     };
     // mono an affine function of the depth: PCC 1, loss 0
     c.mono = c.depth.iter().map(|d| 2.0 * d - 1.0).collect();
@@ -305,7 +307,8 @@ fn gradient_through_the_rasterizer_matches_finite_differences() {
         .collect();
     for cfg in [
         DepthLossConfig {
-            space: DepthSpace::Normalised { alpha_min: 0.3 },
+            space: DepthSpace::Normalised,
+            alpha_min: 0.3,
             mono: MonoDepth::Inverse,
             weight: 1.0,
         },
@@ -313,6 +316,7 @@ fn gradient_through_the_rasterizer_matches_finite_differences() {
             space: DepthSpace::Raw,
             mono: MonoDepth::Negated,
             weight: 1.0,
+            ..Default::default()
         },
     ] {
         let r = Rasterizer::new(&gpu);

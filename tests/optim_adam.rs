@@ -228,7 +228,7 @@ fn adam_chunked_dispatch_gives_same_bits() {
 fn train_shaders_validate() {
     for (name, src) in [
         gsd::train::adam::shader_source(),
-        gsd::splat::densify::shader_source(),
+        gsd::train::densify::shader_source(),
     ] {
         let module = naga::front::wgsl::parse_str(src)
             .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));

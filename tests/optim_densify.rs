@@ -4,9 +4,9 @@
 use gsd::gpu::Gpu;
 use gsd::render::raster::GpuSplats;
 use gsd::rng::Rng;
-use gsd::splat::densify::{densify_and_prune, reset_opacity, DensifyConfig, DensifyReport};
 use gsd::splat::{sh_coeffs, Splats};
 use gsd::train::adam::{Adam, AdamState};
+use gsd::train::densify::{densify_and_prune, reset_opacity, DensifyConfig, DensifyReport};
 
 fn gpu() -> Gpu {
     Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")

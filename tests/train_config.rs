@@ -1,10 +1,11 @@
 //! Config presets, overrides and errors; checkpoint serialisation and corruption (no GPU).
 
 use clap::Parser;
+use gsd::loss::depth::{DepthSpace, MonoDepth};
 use gsd::splat::Splats;
 use gsd::train::adam::AdamState;
 use gsd::train::checkpoint::{self, Checkpoint, RunInfo};
-use gsd::train::config::{DepthSpaceKey, DropSchedule, MonoKey, TrainConfig, PRESETS};
+use gsd::train::config::{DropSchedule, TrainConfig, PRESETS};
 
 fn tmp(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("gsd_train_config_{}", std::process::id()));
@@ -78,8 +79,8 @@ fn regulariser_keys_set_and_validate() {
     c.set("drop.ramp_until=300").unwrap();
     c.set("opacity_decay.factor=0.99").unwrap();
     c.validate().unwrap();
-    assert_eq!(c.depth.space, DepthSpaceKey::Raw);
-    assert_eq!(c.depth.mono, MonoKey::Inverse);
+    assert_eq!(c.depth.space, DepthSpace::Raw);
+    assert_eq!(c.depth.mono, MonoDepth::Inverse);
     assert_eq!(c.drop.ramp_until, Some(300));
     let e = format!("{:#}", c.clone().set("depth.mono=upside_down").unwrap_err());
     assert!(e.contains("depth.mono"), "{e}");

@@ -6,7 +6,7 @@
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
-use gsd::train::trainer::{self, TrainOptions};
+use gsd::train::run::{self, TrainOptions};
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
@@ -68,7 +68,7 @@ fn straight() -> &'static Path {
     static RUN: OnceLock<PathBuf> = OnceLock::new();
     RUN.get_or_init(|| {
         let out = dir("straight");
-        trainer::train(&gpu(), &options(&out, config(), false, None)).unwrap();
+        run::train(&gpu(), &options(&out, config(), false, None)).unwrap();
         out
     })
 }
@@ -113,20 +113,20 @@ fn retention_keeps_the_newest_two_and_the_final_checkpoint() {
     c.iters = 50;
     let mut o = options(&out, c, false, None);
     o.iters = Some(50);
-    trainer::train(&gpu(), &o).unwrap();
+    run::train(&gpu(), &o).unwrap();
     assert_eq!(steps(&out), vec![50, 40, 30]);
 }
 
 #[test]
 fn a_truncated_newest_checkpoint_resumes_from_the_previous_one() {
     let out = dir("truncated");
-    trainer::train(&gpu(), &options(&out, config(), false, Some(20))).unwrap();
+    run::train(&gpu(), &options(&out, config(), false, Some(20))).unwrap();
     assert_eq!(steps(&out), vec![20, 10]);
     let newest = checkpoint::checkpoint_path(&out, 20);
     let bytes = std::fs::read(&newest).unwrap();
     std::fs::write(&newest, &bytes[..bytes.len() * 2 / 3]).unwrap();
     // resumes from step 10 (with a warning naming ckpt_000020) and rewrites 20 on the way
-    trainer::train(&gpu(), &options(&out, config(), true, None)).unwrap();
+    run::train(&gpu(), &options(&out, config(), true, None)).unwrap();
     checkpoint::load(&newest).unwrap();
     assert_same_final_model(straight(), &out);
 }
@@ -142,7 +142,7 @@ fn a_failed_checkpoint_write_names_the_path_and_keeps_the_previous_one() {
         std::process::id()
     ));
     std::fs::create_dir_all(blocker.join("x")).unwrap();
-    let e = trainer::train(&gpu(), &options(&out, config(), false, None)).unwrap_err();
+    let e = run::train(&gpu(), &options(&out, config(), false, None)).unwrap_err();
     let e = format!("{e:#}");
     assert!(
         e.contains(&checkpoint::checkpoint_path(&out, 20).display().to_string()),
@@ -152,7 +152,7 @@ fn a_failed_checkpoint_write_names_the_path_and_keeps_the_previous_one() {
     checkpoint::load(&checkpoint::checkpoint_path(&out, 10)).unwrap();
     // once the disk is fixed the run resumes from step 10 and ends as a straight run
     std::fs::remove_dir_all(&blocker).unwrap();
-    trainer::train(&gpu(), &options(&out, config(), true, None)).unwrap();
+    run::train(&gpu(), &options(&out, config(), true, None)).unwrap();
     assert_same_final_model(straight(), &out);
 }
 
@@ -166,7 +166,7 @@ fn a_diverging_learning_rate_stops_at_that_step_without_a_bad_checkpoint() {
     c.lr.sh_dc = 3e38;
     let e = format!(
         "{:#}",
-        trainer::train(&gpu(), &options(&out, c, false, None)).unwrap_err()
+        run::train(&gpu(), &options(&out, c, false, None)).unwrap_err()
     );
     let at: u32 = e
         .split("training diverged at step ")

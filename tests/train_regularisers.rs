@@ -3,14 +3,16 @@
 //! DropGaussian, monocular-map input errors, and a bit-identical resume with all of them on.
 
 use gsd::gpu::Gpu;
+use gsd::loss::depth::MonoDepth;
 use gsd::prior::mono_depth::{self, MonoDepthSource};
 use gsd::scene::npy::{read_npy, save_npy_f32, write_npy_f64};
 use gsd::scene::synthetic;
 use gsd::train::checkpoint::{self, RunInfo};
-use gsd::train::config::{DropSchedule, MonoKey, TrainConfig};
+use gsd::train::config::{DropSchedule, TrainConfig};
 use gsd::train::log::LogRecord;
 use gsd::train::regularise::{opacity_decay_f64, Regularisers};
-use gsd::train::trainer::{self, TrainOptions, Trainer};
+use gsd::train::run::{self, TrainOptions};
+use gsd::train::trainer::Trainer;
 use std::path::{Path, PathBuf};
 
 fn gpu() -> Gpu {
@@ -55,8 +57,8 @@ fn config(iters: u32) -> TrainConfig {
 
 /// A trainer on the synthetic scene with the given config, maps from `maps` when given.
 fn trainer<'g>(gpu: &'g Gpu, cfg: TrainConfig, maps: Option<&Path>) -> Trainer<'g> {
-    let scene = trainer::load_scene(gpu, &run_info(), &cfg).unwrap();
-    let split = trainer::split(&scene, &run_info()).unwrap();
+    let scene = run::load_scene(gpu, &run_info(), &cfg).unwrap();
+    let split = run::split(&scene, &run_info()).unwrap();
     let mono = maps.map(|dir| {
         let run = tmp("trainer_cache");
         let m = mono_depth::load(
@@ -86,7 +88,7 @@ fn depth_loss_changes_training_and_decreases() {
     gt_depth_dir(&gpu, &maps);
     let mut cfg = config(30);
     cfg.depth.weight = 0.5;
-    cfg.depth.mono = MonoKey::AsGiven;
+    cfg.depth.mono = MonoDepth::AsGiven;
     let mut with = trainer(&gpu, cfg.clone(), Some(&maps));
     let rec = steps(&mut with, 30);
     let d: Vec<f32> = rec.iter().map(|r| r.depth_loss.unwrap()).collect();
@@ -196,7 +198,7 @@ fn depth_loss_from_step_and_missing_maps() {
         stop_after: None,
         quiet: true,
     };
-    let e = format!("{:#}", trainer::train(&gpu, &opts).unwrap_err());
+    let e = format!("{:#}", run::train(&gpu, &opts).unwrap_err());
     assert!(e.contains("no monocular depth maps"), "{e}");
     let _ = std::fs::remove_dir_all(&maps);
     let _ = std::fs::remove_dir_all(&opts.out);
@@ -319,8 +321,8 @@ type BadCase<'a> = (&'a str, Option<(String, Vec<u8>)>, &'a str, String);
 fn bad_mono_depth_inputs_name_the_file() {
     let gpu = gpu();
     let cfg = config(10);
-    let scene = trainer::load_scene(&gpu, &run_info(), &cfg).unwrap();
-    let split = trainer::split(&scene, &run_info()).unwrap();
+    let scene = run::load_scene(&gpu, &run_info(), &cfg).unwrap();
+    let split = run::split(&scene, &run_info()).unwrap();
     let stems: Vec<String> = split
         .train
         .iter()
@@ -416,8 +418,8 @@ fn bad_mono_depth_inputs_name_the_file() {
 fn mono_depth_formats_resize_and_cache() {
     let gpu = gpu();
     let cfg = config(10);
-    let scene = trainer::load_scene(&gpu, &run_info(), &cfg).unwrap();
-    let split = trainer::split(&scene, &run_info()).unwrap();
+    let scene = run::load_scene(&gpu, &run_info(), &cfg).unwrap();
+    let split = run::split(&scene, &run_info()).unwrap();
     let stems: Vec<String> = split
         .train
         .iter()
@@ -478,7 +480,7 @@ fn resume_config() -> TrainConfig {
     c.densify.until = Some(35);
     c.densify.opacity_reset_interval = 30;
     c.depth.weight = 0.2;
-    c.depth.mono = MonoKey::AsGiven;
+    c.depth.mono = MonoDepth::AsGiven;
     c.drop.rate = 0.3;
     c.drop.schedule = DropSchedule::Linear;
     c.opacity_decay.factor = 0.99;
@@ -506,7 +508,7 @@ fn resume_with_every_regulariser_is_bit_identical() {
             stop_after,
             quiet: true,
         };
-        trainer::train(&gpu, &opts).unwrap();
+        run::train(&gpu, &opts).unwrap();
     };
     let (a, b) = (base.join("straight"), base.join("resumed"));
     train(&a, false, None);

@@ -4,7 +4,7 @@
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
-use gsd::train::trainer::{self, TrainOptions};
+use gsd::train::run::{self, TrainOptions};
 use std::path::Path;
 
 const ITERS: u32 = 40;
@@ -36,7 +36,7 @@ fn train(gpu: &Gpu, dir: &Path, resume: bool, stop_after: Option<u32>) {
         stop_after,
         quiet: true,
     };
-    trainer::train(gpu, &opts).unwrap();
+    run::train(gpu, &opts).unwrap();
 }
 
 #[test]

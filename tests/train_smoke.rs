@@ -6,7 +6,7 @@ mod nets_common;
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::RunInfo;
 use gsd::train::config::TrainConfig;
-use gsd::train::trainer::{self, TrainOptions, TrainReport};
+use gsd::train::run::{self, TrainOptions, TrainReport};
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
@@ -34,7 +34,7 @@ fn run() -> &'static (PathBuf, TrainReport) {
             stop_after: None,
             quiet: true,
         };
-        let report = trainer::train(&gpu, &opts).expect("training runs");
+        let report = run::train(&gpu, &opts).expect("training runs");
         (dir, report)
     })
 }
@@ -85,7 +85,7 @@ fn export_round_trips_through_ply() {
     ])
     .unwrap();
     gsd::cli::run(cli).unwrap();
-    let (ckpt, _) = trainer::read_run_splats(dir).unwrap();
+    let (ckpt, _) = run::read_run_splats(dir).unwrap();
     let back = gsd::splat::ply::read_ply(&ply).unwrap();
     assert_eq!(
         back, ckpt.splats,

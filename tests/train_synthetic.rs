@@ -56,7 +56,8 @@ fn ground_truth_depth_is_within_bounds() {
 fn extent_scale_multiplies_the_camera_extent() {
     use gsd::train::checkpoint::RunInfo;
     use gsd::train::config::TrainConfig;
-    use gsd::train::trainer::{self, Trainer};
+    use gsd::train::run;
+    use gsd::train::trainer::Trainer;
     let gpu = Gpu::new(None).unwrap();
     let run = RunInfo {
         scene: "synthetic".into(),
@@ -65,8 +66,8 @@ fn extent_scale_multiplies_the_camera_extent() {
     let extent = |scale: f32| {
         let mut cfg = TrainConfig::preset("synthetic").unwrap();
         cfg.extent_scale = scale;
-        let scene = trainer::load_scene(&gpu, &run, &cfg).unwrap();
-        let split = trainer::split(&scene, &run).unwrap();
+        let scene = run::load_scene(&gpu, &run, &cfg).unwrap();
+        let split = run::split(&scene, &run).unwrap();
         let cams = scene::camera_extent(&scene, &split.train);
         (Trainer::new(&gpu, scene, split, cfg).unwrap().extent, cams)
     };

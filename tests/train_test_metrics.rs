@@ -5,7 +5,7 @@
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
-use gsd::train::trainer::{self, TrainOptions};
+use gsd::train::run::{self, TrainOptions};
 use std::path::{Path, PathBuf};
 
 const ITERS: u32 = 40;
@@ -41,7 +41,7 @@ fn train_with(gpu: &Gpu, dir: &Path, test_every: u32, densify_from: u32, checkpo
         stop_after: None,
         quiet: true,
     };
-    trainer::train(gpu, &opts).unwrap();
+    run::train(gpu, &opts).unwrap();
 }
 
 /// An empty temp folder for `tag` and two run folders `a`, `b` in it.
@@ -105,8 +105,8 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
         scene: "synthetic".into(),
         views: "3".into(),
     };
-    let scene = trainer::load_scene(&gpu, &run, &TrainConfig::preset("synthetic").unwrap());
-    let split = trainer::split(&scene.unwrap(), &run).unwrap();
+    let scene = run::load_scene(&gpu, &run, &TrainConfig::preset("synthetic").unwrap());
+    let split = run::split(&scene.unwrap(), &run).unwrap();
     let mt = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(None, true)).unwrap();
     assert!(mt.train_views && !m.train_views);
     let seen: Vec<usize> = mt.images.iter().map(|im| im.view).collect();

@@ -9,8 +9,8 @@ use crate::render::{Camera, RenderSettings};
 use crate::scene::{self, SceneFormat};
 use crate::train::checkpoint::RunInfo;
 use crate::train::config::{TrainConfig, PRESETS};
+use crate::train::run::{self, TrainOptions};
 use crate::train::signals;
-use crate::train::trainer::{self, TrainOptions};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -139,7 +139,7 @@ pub fn train(adapter: Option<&str>, a: &TrainArgs) -> Result<()> {
         stop_after: a.stop_after,
         quiet: a.quiet,
     };
-    let r = trainer::train(&gpu, &opts)?;
+    let r = run::train(&gpu, &opts)?;
     if let Some(signal) = r.stopped_by {
         return Err(signals::Preempted {
             signal,
@@ -163,7 +163,7 @@ pub fn train(adapter: Option<&str>, a: &TrainArgs) -> Result<()> {
 }
 
 pub fn export(a: &ExportArgs) -> Result<()> {
-    let (ckpt, path) = trainer::read_run_splats(&a.run)?;
+    let (ckpt, path) = run::read_run_splats(&a.run)?;
     crate::splat::ply::write_ply(&a.ply, &ckpt.splats)?;
     println!(
         "exported {} Gaussians (step {}, {}) to {}",
@@ -278,7 +278,7 @@ fn eval_table(adapter: Option<&str>, a: &EvalArgs, jobs: &Path) -> Result<()> {
             jobs,
             tables: &tables,
         };
-        trainer::write_json(p, &doc)?;
+        run::write_json(p, &doc)?;
     }
     Ok(())
 }
@@ -297,7 +297,7 @@ pub fn info_scene(_adapter: Option<&str>, scene_name: &str, a: &InfoArgs) -> Res
     };
     let scene = scene::load_scene(scene_name, &opts)?;
     let split = scene::make_split(&scene, views)?;
-    let points = trainer::initial_points(&scene, &split, &cfg)?;
+    let points = run::initial_points(&scene, &split, &cfg)?;
     print!("{}", scene::describe(&scene, &split, &points));
     println!(
         "config: {preset} (init {}, resolution {}, background {:?})",
@@ -312,11 +312,11 @@ pub fn info_scene(_adapter: Option<&str>, scene_name: &str, a: &InfoArgs) -> Res
 /// `gsd render --run DIR --path spiral|trajectory`: PNG frames and an animation.
 pub fn render_path(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
     let dir = a.run.as_ref().expect("caller checks --run");
-    let (run, cfg) = trainer::read_run(dir)?;
-    let (ckpt, _) = trainer::read_run_splats(dir)?;
+    let (run, cfg) = run::read_run(dir)?;
+    let (ckpt, _) = run::read_run_splats(dir)?;
     let gpu = Gpu::new(adapter)?;
-    let scene = trainer::load_scene(&gpu, &run, &cfg)?;
-    let split = trainer::split(&scene, &run)?;
+    let scene = run::load_scene(&gpu, &run, &cfg)?;
+    let split = run::split(&scene, &run)?;
     let cams: Vec<Camera> = scene.views.iter().map(|v| v.camera).collect();
     let frames = match a.path.as_str() {
         "spiral" => {
@@ -362,10 +362,10 @@ pub fn render_path(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
 /// float32 H×W, 0 where alpha < 0.5: the format `gsd train --mono-depth` reads).
 pub fn render_views(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
     let dir = a.run.as_ref().expect("caller checks --run");
-    let (run, cfg) = trainer::read_run(dir)?;
-    let (ckpt, _) = trainer::read_run_splats(dir)?;
+    let (run, cfg) = run::read_run(dir)?;
+    let (ckpt, _) = run::read_run_splats(dir)?;
     let gpu = Gpu::new(adapter)?;
-    let scene = trainer::load_scene(&gpu, &run, &cfg)?;
+    let scene = run::load_scene(&gpu, &run, &cfg)?;
     let out = a.out.clone().unwrap_or_else(|| dir.join("path_views"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let settings = run_settings(a, &cfg, &ckpt);

@@ -40,16 +40,18 @@ pub fn shader_source() -> (&'static str, String) {
 }
 
 /// Which rendered depth is correlated (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum DepthSpace {
     /// Σwz / alpha, pixels with alpha ≤ `alpha_min` excluded.
-    Normalised { alpha_min: f32 },
+    Normalised,
     /// Σwz as rendered.
     Raw,
 }
 
 /// How the monocular map is read.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum MonoDepth {
     /// Correlate with the map as given (a depth map).
     AsGiven,
@@ -62,6 +64,8 @@ pub enum MonoDepth {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthLossConfig {
     pub space: DepthSpace,
+    /// Alpha threshold of [`DepthSpace::Normalised`].
+    pub alpha_min: f32,
     pub mono: MonoDepth,
     /// Scales the loss and its gradient.
     pub weight: f32,
@@ -70,7 +74,8 @@ pub struct DepthLossConfig {
 impl Default for DepthLossConfig {
     fn default() -> Self {
         DepthLossConfig {
-            space: DepthSpace::Normalised { alpha_min: 0.5 },
+            space: DepthSpace::Normalised,
+            alpha_min: 0.5,
             mono: MonoDepth::Negated,
             weight: 1.0,
         }
@@ -274,7 +279,7 @@ fn joined<'a>(
 
 fn params(w: u32, h: u32, groups: u32, masked: bool, cfg: &DepthLossConfig) -> DimsCoef {
     let (normalised, alpha_min) = match cfg.space {
-        DepthSpace::Normalised { alpha_min } => (1, alpha_min),
+        DepthSpace::Normalised => (1, cfg.alpha_min),
         DepthSpace::Raw => (0, 0.0),
     };
     // flag bits as in depth.wgsl
@@ -341,7 +346,7 @@ pub fn depth_loss_f64(
     for &(p, d, m, alpha) in &samples {
         let g = -w * ivd * ((m - mu_m) * ivm - out.pcc * (d - mu_d) * ivd);
         match cfg.space {
-            DepthSpace::Normalised { .. } => {
+            DepthSpace::Normalised => {
                 out.grad_depth[p] = g / alpha;
                 out.grad_alpha[p] = -g * d / alpha;
             }
@@ -364,9 +369,9 @@ fn sample_f64(
         return None;
     }
     let (d, alpha) = match cfg.space {
-        DepthSpace::Normalised { alpha_min } => {
+        DepthSpace::Normalised => {
             let a = img[4 * p + 3];
-            if a.is_nan() || a <= alpha_min as f64 {
+            if a.is_nan() || a <= cfg.alpha_min as f64 {
                 return None;
             }
             (depth[p] / a, a)

@@ -15,6 +15,7 @@
 
 pub mod binocular;
 pub mod depth;
+pub mod score;
 pub mod ssim;
 
 pub use ssim::{psnr, ssim_3dgs, ssim_skimage};

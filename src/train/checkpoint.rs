@@ -231,7 +231,26 @@ pub fn to_bytes(c: &Checkpoint) -> Result<Vec<u8>> {
         CHECKSUM_KEY.into(),
         checksum(&meta, data_section(&unsummed)?),
     );
-    Ok(safetensors::serialize(tensors, Some(meta))?)
+    canonical_header(safetensors::serialize(tensors, Some(meta))?)
+}
+
+/// The file with its JSON header's keys sorted: safetensors writes the metadata map in hash
+/// order, which differs between processes, so two runs that end in the same state would
+/// write different bytes.
+fn canonical_header(mut bytes: Vec<u8>) -> Result<Vec<u8>> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n])
+        .context("checkpoint: the safetensors header is not JSON")?;
+    // serde_json's maps are sorted by key
+    let sorted = serde_json::to_vec(&header)?;
+    ensure!(
+        sorted.len() <= n,
+        "checkpoint: header grew when sorted ({} > {n} bytes)",
+        sorted.len()
+    );
+    bytes[8..8 + sorted.len()].copy_from_slice(&sorted);
+    bytes[8 + sorted.len()..8 + n].fill(b' ');
+    Ok(bytes)
 }
 
 /// Writes `c` to `path` via a temporary file in the same folder, synced, then renamed.

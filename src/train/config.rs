@@ -1,6 +1,7 @@
 //! Training hyper-parameters: one serde struct with the 3DGS defaults, presets per dataset in
 //! `configs/NAME.json`, single-value overrides from the command line.
 
+pub use super::densify::DensifyConfig;
 use crate::loss::depth::{DepthLossConfig, DepthSpace, MonoDepth};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -105,10 +106,10 @@ pub struct DepthConfig {
     pub from_step: u32,
     /// Rendered depth correlated: "normalised" (Σwz / alpha, pixels with alpha ≤ `alpha_min`
     /// left out) or "raw" (the alpha-weighted Σwz).
-    pub space: DepthSpaceKey,
+    pub space: DepthSpace,
     /// How the monocular map is read: "negated" (−m: DPT disparity as FSGS uses it; default),
     /// "as_given" (m is a depth, e.g. from `gsd render --path views`), "inverse" (1/m).
-    pub mono: MonoKey,
+    pub mono: MonoDepth,
     /// Alpha threshold of the normalised space.
     pub alpha_min: f32,
     /// Where the maps came from (`--mono-depth DIR`, or `dpt[:MODEL]` for maps DPT estimates
@@ -118,21 +119,6 @@ pub struct DepthConfig {
     /// Network input size of the DPT source (MiDaS rule: the side that reaches it, both sides
     /// multiples of 32; FSGS and MiDaS use 384).
     pub dpt_size: u32,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DepthSpaceKey {
-    Normalised,
-    Raw,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MonoKey {
-    AsGiven,
-    Negated,
-    Inverse,
 }
 
 /// DropGaussian (Park et al., CVPR 2025): each training render drops every Gaussian with
@@ -212,8 +198,8 @@ impl Default for DepthConfig {
         DepthConfig {
             weight: 0.0,
             from_step: 1,
-            space: DepthSpaceKey::Normalised,
-            mono: MonoKey::Negated,
+            space: DepthSpace::Normalised,
+            mono: MonoDepth::Negated,
             alpha_min: 0.5,
             maps: None,
             dpt_size: 384,
@@ -246,17 +232,9 @@ impl DepthConfig {
     /// The loss kernel's settings (its weight is λ_depth).
     pub fn loss_config(&self) -> DepthLossConfig {
         DepthLossConfig {
-            space: match self.space {
-                DepthSpaceKey::Normalised => DepthSpace::Normalised {
-                    alpha_min: self.alpha_min,
-                },
-                DepthSpaceKey::Raw => DepthSpace::Raw,
-            },
-            mono: match self.mono {
-                MonoKey::AsGiven => MonoDepth::AsGiven,
-                MonoKey::Negated => MonoDepth::Negated,
-                MonoKey::Inverse => MonoDepth::Inverse,
-            },
+            space: self.space,
+            alpha_min: self.alpha_min,
+            mono: self.mono,
             weight: self.weight,
         }
     }
@@ -292,33 +270,6 @@ pub struct LrConfig {
     pub adam_beta1: f64,
     pub adam_beta2: f64,
     pub adam_eps: f64,
-}
-
-/// Adaptive density control (3DGS `densify_and_prune`) and opacity reset.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DensifyConfig {
-    pub enabled: bool,
-    /// Densify at steps from..until (exclusive), every `interval` steps.
-    pub from: u32,
-    /// null = half the schedule (few-shot runs stop growing early).
-    pub until: Option<u32>,
-    pub interval: u32,
-    /// Mean view-space positional gradient above which a Gaussian is cloned or split.
-    pub grad_threshold: f32,
-    /// Gaussians larger than this fraction of the scene extent are split, smaller cloned.
-    pub percent_dense: f32,
-    /// Prune below this opacity.
-    pub min_opacity: f32,
-    /// Prune Gaussians with a larger screen radius (px), once the first opacity reset is past.
-    pub max_screen_size: Option<f32>,
-    pub split_samples: u32,
-    pub split_scale_divisor: f32,
-    /// Split children get opacity 1 − √(1 − α), not α (revised densification; off in 3DGS).
-    pub revised_opacity: bool,
-    /// Steps between opacity resets (0 = never).
-    pub opacity_reset_interval: u32,
-    pub opacity_reset_value: f32,
 }
 
 impl Default for TrainConfig {
@@ -370,26 +321,6 @@ impl Default for LrConfig {
     }
 }
 
-impl Default for DensifyConfig {
-    fn default() -> Self {
-        DensifyConfig {
-            enabled: true,
-            from: 500,
-            until: None,
-            interval: 100,
-            grad_threshold: 0.0005,
-            percent_dense: 0.01,
-            min_opacity: 0.005,
-            max_screen_size: Some(20.0),
-            split_samples: 2,
-            split_scale_divisor: 1.6,
-            revised_opacity: false,
-            opacity_reset_interval: 3000,
-            opacity_reset_value: 0.01,
-        }
-    }
-}
-
 impl TrainConfig {
     /// Reads a config file. Errors name the file and, for a bad value, the field.
     pub fn from_file(path: &Path) -> Result<TrainConfig> {
@@ -400,7 +331,7 @@ impl TrainConfig {
 
     pub fn from_json(text: &str) -> Result<TrainConfig> {
         let value: Value = serde_json::from_str(text).context("not valid JSON")?;
-        from_value(value)
+        from_value(with_base(value, 0)?)
     }
 
     /// A config file path, or the name of a built-in preset (`configs/NAME.json`, compiled in
@@ -690,5 +621,45 @@ fn set_path(root: &mut Value, path: &str, new: Value) {
     }
     if let Value::Object(o) = slot {
         o.insert(parts[parts.len() - 1].to_string(), new);
+    }
+}
+
+/// A config object with `"base": "PRESET"` is that preset with the object's values merged
+/// over it (section by section), so `llff_gsd` is `llff_fewshot` plus its `gsd` section.
+fn with_base(value: Value, depth: usize) -> Result<Value> {
+    let Value::Object(mut obj) = value else {
+        return Ok(value);
+    };
+    let Some(base) = obj.remove("base") else {
+        return Ok(Value::Object(obj));
+    };
+    let name = base
+        .as_str()
+        .context("\"base\" must name a built-in preset")?;
+    anyhow::ensure!(depth < 4, "config \"base\" chain too deep at {name:?}");
+    let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == name) else {
+        bail!(
+            "\"base\": {name:?} is not a preset ({})",
+            PRESETS.iter().map(|p| p.0).collect::<Vec<_>>().join(", ")
+        );
+    };
+    let base: Value = serde_json::from_str(text).context("not valid JSON")?;
+    Ok(merge(with_base(base, depth + 1)?, Value::Object(obj)))
+}
+
+/// `over` merged into `base`: objects key by key, anything else replaced.
+fn merge(base: Value, over: Value) -> Value {
+    match (base, over) {
+        (Value::Object(mut b), Value::Object(o)) => {
+            for (k, v) in o {
+                let merged = match b.remove(&k) {
+                    Some(bv) => merge(bv, v),
+                    None => v,
+                };
+                b.insert(k, merged);
+            }
+            Value::Object(b)
+        }
+        (_, o) => o,
     }
 }

@@ -4,9 +4,13 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod config;
+pub mod densify;
 pub mod finite;
 pub mod log;
+pub mod objective;
+pub mod objectives;
 pub mod progress;
 pub mod regularise;
+pub mod run;
 pub mod signals;
 pub mod trainer;

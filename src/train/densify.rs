@@ -7,10 +7,11 @@
 //! order (3DGS appends new Gaussians at the end; rendering does not depend on the order).
 //! Only the new count and three totals are read back.
 
+use super::adam::{Adam, Moments};
 use crate::gpu::{dispatch, Gpu};
 use crate::render::raster::{new_stats, GpuSplats};
-use crate::train::adam::{Adam, Moments};
 use anyhow::Result;
+use serde::{Deserialize, Serialize};
 use wgpu::Buffer;
 
 const DENSIFY: &str = include_str!("../../shaders/train/densify.wgsl");
@@ -20,30 +21,41 @@ pub fn shader_source() -> (&'static str, &'static str) {
     ("train/densify", DENSIFY)
 }
 
-/// Densification thresholds (3DGS defaults in [`Default`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Adaptive density control (3DGS `densify_and_prune`) and opacity reset: the `densify`
+/// section of the training config (3DGS defaults) and the thresholds the kernels use.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DensifyConfig {
-    /// Average ‖∂L/∂mean2d‖ (NDC units) at or above which a Gaussian is densified.
+    pub enabled: bool,
+    /// Densify at steps from..until (exclusive), every `interval` steps.
+    pub from: u32,
+    /// null = half the schedule (few-shot runs stop growing early).
+    pub until: Option<u32>,
+    pub interval: u32,
+    /// Mean view-space positional gradient above which a Gaussian is cloned or split.
     pub grad_threshold: f32,
-    /// Fraction of the scene extent separating small (cloned) from large (split) Gaussians.
+    /// Gaussians larger than this fraction of the scene extent are split, smaller cloned.
     pub percent_dense: f32,
-    /// Gaussians with sigmoid(opacity) below this are pruned.
+    /// Prune below this opacity.
     pub min_opacity: f32,
-    /// Also prune Gaussians wider than this many pixels or larger than 0.1·extent
-    /// (3DGS enables it after the first opacity reset).
+    /// Prune Gaussians with a larger screen radius (px), once the first opacity reset is past.
     pub max_screen_size: Option<f32>,
-    /// Children per split Gaussian (3DGS N).
     pub split_samples: u32,
-    /// Children's scales are the parent's divided by this (3DGS 0.8·N).
     pub split_scale_divisor: f32,
-    /// Split children get opacity 1 − √(1 − α) instead of the parent's α, so that two of them
-    /// stacked along a ray composite to α (Rota Bulò et al. 2024, gsplat's `revised_opacity`).
+    /// Split children get opacity 1 − √(1 − α), not α (revised densification; off in 3DGS).
     pub revised_opacity: bool,
+    /// Steps between opacity resets (0 = never).
+    pub opacity_reset_interval: u32,
+    pub opacity_reset_value: f32,
 }
 
 impl Default for DensifyConfig {
     fn default() -> Self {
         DensifyConfig {
+            enabled: true,
+            from: 500,
+            until: None,
+            interval: 100,
             grad_threshold: 0.0002,
             percent_dense: 0.01,
             min_opacity: 0.005,
@@ -51,6 +63,8 @@ impl Default for DensifyConfig {
             split_samples: 2,
             split_scale_divisor: 1.6,
             revised_opacity: false,
+            opacity_reset_interval: 3000,
+            opacity_reset_value: 0.01,
         }
     }
 }

@@ -1,0 +1,187 @@
+//! The seam between the training step and its losses. Every objective (photometric, depth
+//! correlation, binocular consistency, the GSD prior) owns its config section, its buffers
+//! and its log fields, and acts in four phases that the step runs over all objectives in a
+//! fixed order:
+//! 1. [`Objective::prepare`]: is it on at this step? It draws from the trainer's random
+//!    stream only when it is (so turning one on never shifts another's draws).
+//! 2. [`Objective::render`]: renders of its own, after the train view's.
+//! 3. [`Objective::loss`]: losses of the train view's render, recorded into one encoder; their
+//!    image gradients go into [`ImageGrads`] (the train view's `v_img`/`v_depth`).
+//! 4. [`Objective::backward`]: gradients through its own renders, added into the shared
+//!    parameter gradients after the train view's backward.
+//!
+//! [`Objective::record`] then reads back what the log shows (only at measured steps).
+
+use super::log::LogRecord;
+use super::regularise::Regularisers;
+use crate::gpu::Gpu;
+use crate::render::raster::{new_stats, Frame, GpuGrads, GpuSplats, Rasterizer};
+use crate::render::{Camera, RenderSettings};
+use crate::rng::Rng;
+use crate::scene::{Scene, Split};
+use anyhow::Result;
+use std::collections::HashMap;
+use wgpu::Buffer;
+
+/// A train view's monocular depth map on the GPU, its host copy, and its valid-pixel mask when
+/// it has pixels without depth (see [`crate::prior::mono_depth`]).
+pub struct MonoMap {
+    pub map: Buffer,
+    pub host: Vec<f32>,
+    pub mask: Option<Buffer>,
+}
+
+/// What an objective may read about a step before anything is rendered.
+pub struct StepInfo<'a> {
+    /// The step being made (1-based).
+    pub it: u32,
+    pub view: usize,
+    pub extent: f32,
+    pub seed: u64,
+    pub mono: &'a HashMap<usize, MonoMap>,
+    pub scene: &'a Scene,
+}
+
+/// What an objective may read and use during a step, once the train view is rendered.
+pub struct StepCtx<'a> {
+    pub gpu: &'a Gpu,
+    pub rast: &'a Rasterizer,
+    pub reg: &'a Regularisers,
+    pub splats: &'a GpuSplats,
+    pub scene: &'a Scene,
+    pub split: &'a Split,
+    pub it: u32,
+    pub seed: u64,
+    pub extent: f32,
+    /// The train view, its camera and its target image (`[H*W*4]` RGBA).
+    pub view: usize,
+    pub cam: &'a Camera,
+    pub target: &'a Buffer,
+    pub settings: &'a RenderSettings,
+    /// DropGaussian's opacity multiplier of this step, when it drops.
+    pub opacity_mult: Option<&'a Buffer>,
+    /// The train view's render.
+    pub frame: &'a Frame,
+    pub mono: &'a HashMap<usize, MonoMap>,
+    /// All train views' target images, by view index.
+    pub targets: &'a HashMap<usize, Buffer>,
+}
+
+/// The train view's image gradients that objectives add into: `v_img` `[H*W*4]` (the
+/// photometric loss writes it first) and `v_depth` `[H*W]`, which the first objective with a
+/// depth gradient claims (its own buffer) and later ones add into.
+pub struct ImageGrads {
+    pub v_img: Buffer,
+    pub v_depth: Option<Buffer>,
+    /// Pixels of the train view.
+    pub px: u32,
+}
+
+impl ImageGrads {
+    /// `v_img += g` (`[H*W*4]`).
+    pub fn add_img(&self, cx: &StepCtx, enc: &mut wgpu::CommandEncoder, g: &Buffer) {
+        cx.reg.add_assign(cx.gpu, enc, &self.v_img, g, 4 * self.px);
+    }
+
+    /// `v_depth += g` (`[H*W]`), or `v_depth = g` for the first.
+    pub fn add_depth(&mut self, cx: &StepCtx, enc: &mut wgpu::CommandEncoder, g: &Buffer) {
+        match &self.v_depth {
+            Some(d) => cx.reg.add_assign(cx.gpu, enc, d, g, self.px),
+            None => self.v_depth = Some(g.clone()),
+        }
+    }
+}
+
+/// One training objective (module docs).
+pub trait Objective {
+    /// Whether it acts at this step (decided once per step, before rendering).
+    fn prepare(&mut self, info: &StepInfo, rng: &mut Rng) -> Result<bool>;
+
+    /// Its own renders (only called when on).
+    fn render(&mut self, _cx: &StepCtx) -> Result<()> {
+        Ok(())
+    }
+
+    /// Its losses of the train view's render (only called when on).
+    fn loss(
+        &mut self,
+        _cx: &StepCtx,
+        _enc: &mut wgpu::CommandEncoder,
+        _grads: &mut ImageGrads,
+    ) -> Result<()> {
+        Ok(())
+    }
+
+    /// Gradients through its own renders into `grads` (only called when on).
+    fn backward(&mut self, _cx: &StepCtx, _grads: &GpuGrads) -> Result<()> {
+        Ok(())
+    }
+
+    /// Its log fields and its share of `r.loss` (only called when on, at measured steps).
+    fn record(&self, gpu: &Gpu, r: &mut LogRecord);
+
+    /// The run folder, for objectives that write files there (previews).
+    fn set_run_dir(&mut self, _dir: &std::path::Path) {}
+}
+
+/// Parameter gradients of extra renders (a shifted view, trajectory frames) and a statistics
+/// buffer that keeps them out of 3DGS's densification statistics; sized for `n` Gaussians.
+pub struct ScratchGrads {
+    pub grads: GpuGrads,
+    pub stats: Buffer,
+    n: u32,
+}
+
+impl ScratchGrads {
+    /// The buffers in `slot`, made anew when the Gaussian count changed.
+    pub fn for_splats<'a>(
+        slot: &'a mut Option<ScratchGrads>,
+        gpu: &Gpu,
+        splats: &GpuSplats,
+    ) -> &'a ScratchGrads {
+        if slot.as_ref().is_none_or(|s| s.n != splats.n) {
+            *slot = Some(ScratchGrads {
+                grads: GpuGrads::new(gpu, splats),
+                stats: new_stats(gpu, splats.n),
+                n: splats.n,
+            });
+        }
+        slot.as_ref().expect("just made")
+    }
+
+    /// `dst += self` for every parameter's gradient.
+    pub fn add_into(&self, gpu: &Gpu, reg: &Regularisers, dst: &GpuGrads, splats: &GpuSplats) {
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        let (n, src) = (splats.n as u64, &self.grads);
+        let k = 3 * splats.coeffs() as u64;
+        for (d, s, len) in [
+            (&dst.means, &src.means, 3 * n),
+            (&dst.log_scales, &src.log_scales, 3 * n),
+            (&dst.quats, &src.quats, 4 * n),
+            (&dst.opacities, &src.opacities, n),
+            (&dst.sh, &src.sh, k * n),
+        ] {
+            reg.add_assign_chunked(gpu, &mut enc, d, s, len);
+        }
+        gpu.queue.submit(Some(enc.finish()));
+    }
+}
+
+/// Per-image-size outputs of an objective, made at first use.
+pub struct BySize<T>(HashMap<(u32, u32), T>);
+
+impl<T> Default for BySize<T> {
+    fn default() -> Self {
+        BySize(HashMap::new())
+    }
+}
+
+impl<T> BySize<T> {
+    pub fn get_or_make(&mut self, w: u32, h: u32, make: impl FnOnce() -> T) -> &T {
+        self.0.entry((w, h)).or_insert_with(make)
+    }
+
+    pub fn get(&self, w: u32, h: u32) -> Option<&T> {
+        self.0.get(&(w, h))
+    }
+}

@@ -1,0 +1,340 @@
+//! A run folder: what `gsd train` reads and writes around the [`Trainer`] (the scene, split and
+//! initial points of a run, config.json, run.json, log.jsonl, checkpoints, the monocular depth
+//! copy, plot.svg) and the loop that drives the trainer through the schedule. `gsd eval`,
+//! `gsd render` and friends read runs through the same functions.
+
+use super::checkpoint::{self, Checkpoint, RunInfo};
+use super::config::TrainConfig;
+use super::log::{self, JsonlLog, LogRecord};
+use super::progress::Progress;
+use super::trainer::{every, Trainer};
+use crate::gpu::Gpu;
+use crate::prior::mono_depth::{self, MonoDepthSource};
+use crate::scene::{self, InitPoints, LoadOptions, Scene, Split, ViewCount};
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Loads the scene of a run with the config's resolution and background.
+pub fn load_scene(gpu: &Gpu, run: &RunInfo, cfg: &TrainConfig) -> Result<Scene> {
+    if scene::is_synthetic_name(&run.scene) {
+        return scene::synthetic::build(gpu, scene::synthetic_seed(&run.scene)?);
+    }
+    let opts = LoadOptions {
+        resolution: cfg.resolution,
+        background: cfg.background,
+        format: None,
+    };
+    scene::load_scene(&run.scene, &opts)
+}
+
+/// The split of a run (`--views`).
+pub fn split(scene: &Scene, run: &RunInfo) -> Result<Split> {
+    let views: ViewCount = run.views.parse()?;
+    scene::make_split(scene, views)
+}
+
+/// Initial points as `cfg.init` says; "auto" falls back to random points with a note when the
+/// train-view SfM points are not cached.
+pub fn initial_points(
+    scene: &Scene,
+    split: &Split,
+    cfg: &TrainConfig,
+) -> Result<scene::PointCloud> {
+    let random = InitPoints::Random {
+        count: cfg.random_points,
+        seed: cfg.seed,
+    };
+    let sfm_train = InitPoints::SfmTrain { cache_dir: None };
+    match cfg.init.as_str() {
+        "auto" if scene.format == scene::SceneFormat::Synthetic => scene
+            .points
+            .clone()
+            .context("the synthetic scene has no points"),
+        "auto" => match scene::initial_points(scene, split, &sfm_train) {
+            Ok(p) => Ok(p),
+            Err(e) => {
+                eprintln!(
+                    "note: init auto: {} (falling back to {} random points)",
+                    e.to_string().lines().next().unwrap_or(""),
+                    cfg.random_points
+                );
+                scene::initial_points(scene, split, &random)
+            }
+        },
+        "sfm-train" => scene::initial_points(scene, split, &sfm_train),
+        "sfm-all" => scene::initial_points(scene, split, &InitPoints::SfmAll),
+        "random" => scene::initial_points(scene, split, &random),
+        other => bail!("unknown init {other:?}"),
+    }
+}
+
+/// What `gsd train` is asked to do.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub run: RunInfo,
+    pub config: TrainConfig,
+    pub out: PathBuf,
+    /// Continue from the latest checkpoint in `out` (its config; `iters` may lengthen it).
+    pub resume: bool,
+    /// `--iters` as given: on resume the only config value taken from the command line.
+    pub iters: Option<u32>,
+    /// End at this step (writing a checkpoint) although the schedule is longer.
+    pub stop_after: Option<u32>,
+    /// No progress lines.
+    pub quiet: bool,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    /// The signal (SIGTERM, SIGINT) that stopped the run before `end`, after checkpointing.
+    pub stopped_by: Option<&'static str>,
+    pub step: u32,
+    pub gaussians: u32,
+    pub records: Vec<LogRecord>,
+    pub checkpoint: PathBuf,
+    pub steps_per_s: f64,
+}
+
+/// Trains (or resumes) a run into `opts.out`: config.json, run.json, log.jsonl, checkpoints,
+/// plot.svg.
+pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
+    let out = &opts.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if !opts.resume {
+        if let Some(p) = checkpoint::latest(out)? {
+            bail!(
+                "{} already holds a run ({}): pass --resume to continue it, or another --out",
+                out.display(),
+                p.display()
+            );
+        }
+    }
+    checkpoint::remove_stale_temp_files(out);
+    let resume_from = if opts.resume {
+        let (c, _) = checkpoint::latest_good(out)?
+            .with_context(|| format!("--resume: no ckpt_*.safetensors in {}", out.display()))?;
+        Some(c)
+    } else {
+        None
+    };
+    let (run, mut trainer) = match resume_from {
+        Some(mut c) => {
+            // The schedule length may be given again on the command line; all else is the run's.
+            if let Some(k) = opts.iters {
+                c.config.iters = k;
+            }
+            c.config
+                .validate()
+                .context("--resume: the run's config with --iters")?;
+            let scene = load_scene(gpu, &c.run, &c.config)?;
+            let split = split(&scene, &c.run)?;
+            let t = Trainer::from_checkpoint(gpu, scene, split, &c)?;
+            (c.run.clone(), t)
+        }
+        None => {
+            opts.config.validate()?;
+            let scene = load_scene(gpu, &opts.run, &opts.config)?;
+            let split = split(&scene, &opts.run)?;
+            (
+                opts.run.clone(),
+                Trainer::new(gpu, scene, split, opts.config.clone())?,
+            )
+        }
+    };
+    attach_mono_depth(&mut trainer, out, opts.resume)?;
+    write_json(&out.join("config.json"), &effective_config(&trainer.cfg))?;
+    write_json(&out.join("run.json"), &run)?;
+    let log_path = out.join("log.jsonl");
+    let mut jsonl = JsonlLog::open(&log_path, Some(trainer.step))?;
+    let end = opts
+        .stop_after
+        .unwrap_or(trainer.cfg.iters)
+        .min(trainer.cfg.iters);
+    if !opts.quiet {
+        eprintln!(
+            "training {} ({}, {} train views) from step {} to {} of {}: {} Gaussians, extent {:.3}",
+            trainer.scene.name,
+            trainer.split.label,
+            trainer.split.train.len(),
+            trainer.step,
+            end,
+            trainer.cfg.iters,
+            trainer.gaussians(),
+            trainer.extent
+        );
+    }
+    let progress = Progress::new(opts.quiet, trainer.step, trainer.cfg.iters);
+    let start = Instant::now();
+    let first = trainer.step;
+    let mut records = Vec::new();
+    let mut last_ckpt = None;
+    let mut stopped_by = None;
+    while trainer.step < end {
+        if let Some(signal) = super::signals::stop_requested() {
+            stopped_by = Some(signal);
+            break;
+        }
+        let it = trainer.step + 1;
+        let cfg = &trainer.cfg;
+        let test_now = every(it, cfg.test_every) && !trainer.split.test.is_empty();
+        let log_now = every(it, cfg.log_every) || it == end || test_now;
+        let progress_now =
+            !matches!(progress, Progress::Quiet) && (every(it, cfg.progress_every) || it == end);
+        if let Some(mut r) = trainer.step_and_test(log_now || progress_now, test_now)? {
+            r.elapsed_s = start.elapsed().as_secs_f64();
+            if let (Some(p), Some(s)) = (r.test_psnr, r.test_ssim) {
+                progress.note(&format!(
+                    "test views at step {it}: PSNR {p:.3} SSIM {s:.4} ({} Gaussians)",
+                    r.gaussians
+                ));
+            }
+            if log_now {
+                jsonl.write(&r)?;
+                records.push(r.clone());
+            }
+            if progress_now {
+                let sps = (it - first) as f64 / r.elapsed_s.max(1e-9);
+                progress.record(&r, sps);
+            }
+        } else {
+            progress.tick(it);
+        }
+        if let Some((at, d)) = trainer.last_densify.take() {
+            progress.note(&format!(
+                "densify at step {at}: {} cloned, {} split, {} pruned: {} -> {} Gaussians",
+                d.cloned, d.split, d.pruned, d.n_before, d.n_after
+            ));
+        }
+        if every(it, trainer.cfg.checkpoint_every) || it == end {
+            last_ckpt = Some(save_checkpoint(&trainer, &run, out)?);
+        }
+    }
+    let checkpoint = match last_ckpt {
+        Some(p) if stopped_by.is_none() => p,
+        _ => {
+            // Stopped by a signal, or nothing left to do: leave a checkpoint of this state.
+            let path = checkpoint::checkpoint_path(out, trainer.step);
+            let t = Instant::now();
+            if !path.exists() {
+                save_checkpoint(&trainer, &run, out)?;
+            }
+            if let Some(signal) = stopped_by {
+                progress.note(&format!(
+                    "{signal}: checkpoint of step {} ({} Gaussians) written in {:.2} s",
+                    trainer.step,
+                    trainer.gaussians(),
+                    t.elapsed().as_secs_f64()
+                ));
+            }
+            path
+        }
+    };
+    progress.finish();
+    let all = log::read_log(&log_path).unwrap_or_default();
+    let title = format!(
+        "{} — {} ({})",
+        trainer.cfg.method, trainer.scene.name, trainer.split.label
+    );
+    std::fs::write(out.join("plot.svg"), log::plot_svg(&all, &title))
+        .with_context(|| format!("writing {}", out.join("plot.svg").display()))?;
+    let secs = start.elapsed().as_secs_f64();
+    Ok(TrainReport {
+        stopped_by,
+        step: trainer.step,
+        gaussians: trainer.gaussians(),
+        records,
+        checkpoint,
+        steps_per_s: (trainer.step - first) as f64 / secs.max(1e-9),
+    })
+}
+
+/// Writes the trainer's state as `out/ckpt_STEP.safetensors`, then deletes the checkpoints
+/// beyond `checkpoint_keep` (never the final one).
+fn save_checkpoint(trainer: &Trainer, run: &RunInfo, out: &Path) -> Result<PathBuf> {
+    let path = checkpoint::checkpoint_path(out, trainer.step);
+    checkpoint::save(&path, &trainer.checkpoint(run))?;
+    checkpoint::prune(out, trainer.cfg.checkpoint_keep, trainer.cfg.iters)?;
+    Ok(path)
+}
+
+/// Loads the run's monocular depth maps: a new run converts `depth.maps` (`--mono-depth`) into
+/// RUN/mono_depth, a resumed one reads that copy.
+pub fn attach_mono_depth(trainer: &mut Trainer, out: &Path, resumed: bool) -> Result<()> {
+    let cache = out.join(mono_depth::CACHE_DIR);
+    let d = &trainer.cfg.depth;
+    if d.maps.is_none() && d.weight == 0.0 {
+        return Ok(());
+    }
+    let source = match &d.maps {
+        _ if resumed && cache.is_dir() => MonoDepthSource::Cached,
+        Some(spec) if !resumed => match mono_depth::dpt_model(spec) {
+            Some(model) => {
+                let (model, size) = (model.to_string(), d.dpt_size);
+                eprintln!("estimating monocular depth of the train views with DPT ({model})");
+                let maps = mono_depth::estimate_with_dpt(
+                    trainer.gpu(),
+                    &model,
+                    size,
+                    out,
+                    &trainer.scene,
+                    &trainer.split.train,
+                )
+                .context("monocular depth maps")?;
+                return trainer.set_mono_depth(&maps);
+            }
+            None => MonoDepthSource::Dir(PathBuf::from(spec)),
+        },
+        _ => {
+            anyhow::ensure!(
+                d.weight == 0.0,
+                "depth.weight is {} but the run has no monocular depth maps (none in {}); give \
+                 them to a new run with --mono-depth DIR or --mono-depth dpt[:MODEL]",
+                d.weight,
+                cache.display()
+            );
+            return Ok(());
+        }
+    };
+    let maps = mono_depth::load(&source, out, &trainer.scene, &trainer.split.train)
+        .context("monocular depth maps")?;
+    trainer.set_mono_depth(&maps)
+}
+
+/// The config as it acts: `densify.until` and `drop.ramp_until` resolved.
+fn effective_config(cfg: &TrainConfig) -> TrainConfig {
+    let mut c = cfg.clone();
+    c.densify.until = Some(cfg.densify_until());
+    c.drop.ramp_until = Some(cfg.drop.ramp_until.unwrap_or(cfg.iters));
+    c
+}
+
+pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The run folder's run.json and config.json.
+pub fn read_run(dir: &Path) -> Result<(RunInfo, TrainConfig)> {
+    let run_path = dir.join("run.json");
+    let text = std::fs::read_to_string(&run_path).with_context(|| {
+        format!(
+            "{}: not a run folder (no run.json; train one with gsd train --out)",
+            dir.display()
+        )
+    })?;
+    let run: RunInfo =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", run_path.display()))?;
+    let cfg = TrainConfig::from_file(&dir.join("config.json"))?;
+    Ok((run, cfg))
+}
+
+/// The trained Gaussians of a run: its latest checkpoint's parameters.
+pub fn read_run_splats(dir: &Path) -> Result<(Checkpoint, PathBuf)> {
+    let p = checkpoint::latest(dir)?
+        .with_context(|| format!("{}: no ckpt_*.safetensors", dir.display()))?;
+    Ok((checkpoint::load(&p)?, p))
+}
