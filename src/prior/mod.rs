@@ -3,6 +3,7 @@
 
 pub mod ddim;
 pub mod gsd;
+pub mod gsd_render;
 pub mod guidance;
 pub mod mono_depth;
 pub mod schedule;
@@ -16,5 +17,5 @@ pub use warp::{align_scale_shift, Alignment, DepthWarp, WarpedDepth};
 
 /// The WGSL sources of the prior kernels, for validation.
 pub fn shader_sources() -> Vec<(&'static str, String)> {
-    vec![warp::shader_source()]
+    vec![warp::shader_source(), gsd_render::shader_source()]
 }
