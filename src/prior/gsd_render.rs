@@ -228,6 +228,8 @@ pub struct GsdRender {
     align_fit: wgpu::ComputePipeline,
     align_apply: wgpu::ComputePipeline,
     add_assign: wgpu::ComputePipeline,
+    to_planar: wgpu::ComputePipeline,
+    add_planar: wgpu::ComputePipeline,
     scratch: Mutex<Option<Scratch>>,
 }
 
@@ -246,6 +248,8 @@ impl GsdRender {
             align_fit: p("align_fit"),
             align_apply: p("align_apply"),
             add_assign: p("add_assign"),
+            to_planar: p("rgba_to_planar"),
+            add_planar: p("planar_add_rgba"),
             scratch: Mutex::new(None),
         }
     }
@@ -285,16 +289,38 @@ impl GsdRender {
     /// device, which must be the rasterizer's. Untracked: call `with_grad` to take the prior's
     /// gradient with respect to it.
     pub fn frames_tensor(&self, ctx: &Ctx, r: &TrajectoryRender) -> Result<Tensor> {
+        let gpu = &*ctx.gpu;
         let (h, w) = (r.height as usize, r.width as usize);
-        let per: Vec<Tensor> = r
-            .frames
-            .iter()
-            .map(|f| {
-                let rgba = ctx.tensor_from_buffer(&f.img, 0, &[1, h, w, 4])?;
-                ctx.rgb_from_rgba(&rgba)
-            })
-            .collect::<Result<_>>()?;
-        ctx.concat(&per.iter().collect::<Vec<_>>(), 0)
+        let px = h * w;
+        ensure!(
+            r.frames.len() * 3 * px <= u32::MAX as usize,
+            "GSD frames: too many pixels"
+        );
+        let t = ctx.zeros(&[r.frames.len(), 3, h, w])?;
+        // the clear is recorded on ctx's encoder: submit it before the kernels that fill t
+        ctx.flush();
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        for (i, f) in r.frames.iter().enumerate() {
+            let params = gpu.params(
+                "planar_params",
+                &Params {
+                    dims: [px as u32, (i * 3 * px) as u32, 0, 0],
+                },
+            );
+            dispatch(
+                gpu,
+                &mut enc,
+                &self.to_planar,
+                &[
+                    (0, params.as_entire_binding()),
+                    (7, f.img.as_entire_binding()),
+                    (9, t.buffer().as_entire_binding()),
+                ],
+                (px as u64).div_ceil(WG) as u32,
+            );
+        }
+        gpu.queue.submit(Some(enc.finish()));
+        Ok(t)
     }
 
     /// The warped-depth targets of every frame of `r` (paper Eq. 12–14): `mono` (y^j at the
@@ -330,16 +356,17 @@ impl GsdRender {
             .iter()
             .map(|c| self.warp.warp(gpu, &mut enc, &aligned, &r.cams[0], c))
             .collect::<Result<Vec<_>>>()?;
+        let nf = warps.len();
+        let depth_t = ctx.zeros(&[nf, h as usize, w as usize])?;
+        let mask = ctx.zeros(&[nf, h as usize, w as usize])?;
+        // (the clears go first)
+        ctx.flush();
+        for (i, x) in warps.iter().enumerate() {
+            let at = 4 * px * i as u64;
+            enc.copy_buffer_to_buffer(&x.depth, 0, depth_t.buffer(), at, 4 * px);
+            enc.copy_buffer_to_buffer(&x.mask, 0, mask.buffer(), at, 4 * px);
+        }
         gpu.queue.submit(Some(enc.finish()));
-        let stack = |bufs: Vec<&Buffer>| -> Result<Tensor> {
-            let per = bufs
-                .iter()
-                .map(|b| ctx.tensor_from_buffer(b, 0, &[1, h as usize, w as usize]))
-                .collect::<Result<Vec<_>>>()?;
-            ctx.concat(&per.iter().collect::<Vec<_>>(), 0)
-        };
-        let depth_t = stack(warps.iter().map(|x| &x.depth).collect())?;
-        let mask = stack(warps.iter().map(|x| &x.mask).collect())?;
         let share = ctx.scale(&ctx.sum_all(&mask)?, 1.0 / mask.numel() as f32)?;
         Ok(WarpedTargets {
             warps,
@@ -472,17 +499,19 @@ impl GsdRender {
                 d.frames.len()
             );
         }
+        // the gradient may still be recorded on ctx's encoder; f16 is read as f32
+        let grad_frames = grad_frames.map(|g| ctx.f32_of(g)).transpose()?;
+        ctx.flush();
         let mut slot = self.scratch.lock().expect("scratch lock");
         let scratch = scratch_for(&mut slot, gpu, splats);
         let px = (h * w) as u64;
         for (i, frame) in r.frames.iter().enumerate() {
             let v_img = gpu.buffer("gsd_v_img", 16 * px);
+            let mut enc = gpu.device.create_command_encoder(&Default::default());
             let zero_depth;
             let v_depth = match depth {
                 Some(d) => {
-                    let mut enc = gpu.device.create_command_encoder(&Default::default());
                     enc.copy_buffer_to_buffer(&d.frames[i].grad_img, 0, &v_img, 0, 16 * px);
-                    gpu.queue.submit(Some(enc.finish()));
                     &d.frames[i].grad_depth
                 }
                 None => {
@@ -490,9 +519,10 @@ impl GsdRender {
                     &zero_depth
                 }
             };
-            if let Some(g) = grad_frames {
-                ctx.add_into_buffer(&rgba_from_rgb(ctx, g, i)?, &v_img, 0)?;
+            if let Some(g) = &grad_frames {
+                self.add_frame_gradient(gpu, &mut enc, g, i, &v_img, px)?;
             }
+            gpu.queue.submit(Some(enc.finish()));
             rast.backward(
                 gpu,
                 splats,
@@ -504,6 +534,41 @@ impl GsdRender {
             );
             self.add_grads(gpu, splats, &scratch.grads, into);
         }
+        Ok(())
+    }
+
+    /// Records `v_img[RGB] += g[i]` (frame `i` of an `[F,3,H,W]` f32 gradient).
+    fn add_frame_gradient(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        g: &Tensor,
+        i: usize,
+        v_img: &Buffer,
+        px: u64,
+    ) -> Result<()> {
+        let base = i as u64 * 3 * px;
+        ensure!(
+            base + 3 * px <= u32::MAX as u64,
+            "GSD backward: too many pixels"
+        );
+        let params = gpu.params(
+            "planar_params",
+            &Params {
+                dims: [px as u32, base as u32, 0, 0],
+            },
+        );
+        dispatch(
+            gpu,
+            enc,
+            &self.add_planar,
+            &[
+                (0, params.as_entire_binding()),
+                (8, v_img.as_entire_binding()),
+                (10, g.buffer().as_entire_binding()),
+            ],
+            px.div_ceil(WG) as u32,
+        );
         Ok(())
     }
 
@@ -584,14 +649,4 @@ fn scratch_for<'a>(slot: &'a mut Option<Scratch>, gpu: &Gpu, splats: &GpuSplats)
         });
     }
     slot.as_ref().expect("just made")
-}
-
-/// Frame `i` of a `[F,3,H,W]` tensor as `[H,W,4]` RGBA with alpha 0: the inverse of the
-/// layout change [`Ctx::rgb_from_rgba`] does, for adding into a rasterizer `v_img`.
-fn rgba_from_rgb(ctx: &Ctx, g: &Tensor, i: usize) -> Result<Tensor> {
-    let s = g.shape();
-    let (h, w) = (s[2], s[3]);
-    let one = ctx.reshape(&ctx.narrow(g, 0, i, 1)?, &[3, h, w])?;
-    let hwc = ctx.permute(&one, &[1, 2, 0])?;
-    ctx.pad(&hwc, &[(0, 0), (0, 0), (0, 1)])
 }
