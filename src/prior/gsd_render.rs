@@ -111,6 +111,12 @@ pub struct PriorMono {
     pub inverse: bool,
 }
 
+/// Whether the depth loss's reading of the run's monocular maps means they are inverse depth
+/// (DPT's disparity: `Negated` and `Inverse`), i.e. [`PriorMono::inverse`].
+pub fn mono_is_inverse(m: MonoDepth) -> bool {
+    !matches!(m, MonoDepth::AsGiven)
+}
+
 impl PriorMono {
     /// Resizes a `map_w`×`map_h` map (train resolution, as `Trainer::set_mono_depth` gets it)
     /// to `w`×`h` with [`resize_bilinear`] (pixel centres aligned, zeros = no depth, which
@@ -469,8 +475,9 @@ impl GsdRender {
     /// the frame's slice of `grad_frames` (`[F,3,H,W]`, the gradient with respect to
     /// [`Self::frames_tensor`]) in the RGB channels plus the depth loss's alpha gradient,
     /// ∂L/∂depth from the depth loss, through the rasterizer backward; the per-frame
-    /// Gaussian gradients are **added** to `into`. Densification statistics go to a scratch
-    /// buffer (see the module docs).
+    /// Gaussian gradients are **added** to `into` (all but `proj2d`, which stays the caller's,
+    /// as with the trainer's shifted binocular render). Densification statistics go to a
+    /// scratch buffer (see the module docs).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
