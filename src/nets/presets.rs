@@ -68,3 +68,118 @@ pub const DPT_HYBRID_MIDAS: &str = r#"{
   "use_batch_norm_in_fusion_residual": false,
   "use_bias_in_fusion_residual": null
 }"#;
+
+/// The published Stable Video Diffusion `scheduler/scheduler_config.json` (img2vid and
+/// img2vid-xt share it).
+pub const SVD_SCHEDULER: &str = r#"{
+  "_class_name": "EulerDiscreteScheduler",
+  "beta_end": 0.012,
+  "beta_schedule": "scaled_linear",
+  "beta_start": 0.00085,
+  "interpolation_type": "linear",
+  "num_train_timesteps": 1000,
+  "prediction_type": "v_prediction",
+  "sigma_max": 700.0,
+  "sigma_min": 0.002,
+  "steps_offset": 1,
+  "timestep_spacing": "leading",
+  "timestep_type": "continuous",
+  "use_karras_sigmas": true
+}"#;
+
+/// The tiny SVD UNet of the GSD prior's tiny backend (`--backend tiny`): the real layout
+/// (cross-attention in the first level, spatio-temporal blocks) at 32/64 channels, 4 frames.
+/// Its cross-attention width is the tiny CLIP's projection_dim.
+pub const TINY_SVD_UNET: &str = r#"{
+  "_class_name": "UNetSpatioTemporalConditionModel",
+  "addition_time_embed_dim": 8,
+  "block_out_channels": [32, 64],
+  "cross_attention_dim": 32,
+  "down_block_types": ["CrossAttnDownBlockSpatioTemporal", "DownBlockSpatioTemporal"],
+  "in_channels": 8,
+  "layers_per_block": 1,
+  "num_attention_heads": [2, 4],
+  "num_frames": 4,
+  "out_channels": 4,
+  "projection_class_embeddings_input_dim": 24,
+  "sample_size": 8,
+  "transformer_layers_per_block": 1,
+  "up_block_types": ["UpBlockSpatioTemporal", "CrossAttnUpBlockSpatioTemporal"]
+}"#;
+
+/// The tiny SVD VAE: two levels of 32 channels (2 pixels per latent: the real one's 8 would
+/// make the decoder at the prior's resolution the one slow part of a CI step on a CPU
+/// adapter).
+pub const TINY_SVD_VAE: &str = r#"{
+  "_class_name": "AutoencoderKLTemporalDecoder",
+  "block_out_channels": [32, 32],
+  "down_block_types": ["DownEncoderBlock2D", "DownEncoderBlock2D"],
+  "force_upcast": true,
+  "in_channels": 3,
+  "latent_channels": 4,
+  "layers_per_block": 1,
+  "out_channels": 3,
+  "sample_size": 16,
+  "scaling_factor": 0.18215
+}"#;
+
+/// The tiny CLIP image encoder (one layer, 32×32 input, 32-wide embedding).
+pub const TINY_CLIP: &str = r#"{
+  "architectures": ["CLIPVisionModelWithProjection"],
+  "hidden_act": "gelu",
+  "hidden_size": 32,
+  "image_size": 32,
+  "intermediate_size": 64,
+  "layer_norm_eps": 1e-05,
+  "model_type": "clip_vision_model",
+  "num_attention_heads": 2,
+  "num_channels": 3,
+  "num_hidden_layers": 1,
+  "patch_size": 8,
+  "projection_dim": 32
+}"#;
+
+/// The tiny DINO (ViTModel, two layers, patch 8, 32×32 input).
+pub const TINY_DINO: &str = r#"{
+  "architectures": ["ViTModel"],
+  "hidden_act": "gelu",
+  "hidden_size": 32,
+  "image_size": 32,
+  "intermediate_size": 64,
+  "layer_norm_eps": 1e-12,
+  "model_type": "vit",
+  "num_attention_heads": 2,
+  "num_channels": 3,
+  "num_hidden_layers": 2,
+  "patch_size": 8,
+  "qkv_bias": true
+}"#;
+
+/// The tiny DPT (non-hybrid, as dpt-large, four layers all tapped, 32×32 input).
+pub const TINY_DPT: &str = r#"{
+  "architectures": ["DPTForDepthEstimation"],
+  "add_projection": false,
+  "backbone_config": null,
+  "backbone_featmap_shape": null,
+  "backbone_out_indices": [0, 1, 2, 3],
+  "fusion_hidden_size": 16,
+  "head_in_index": -1,
+  "hidden_act": "gelu",
+  "hidden_size": 32,
+  "image_size": 32,
+  "intermediate_size": 64,
+  "is_hybrid": false,
+  "layer_norm_eps": 1e-12,
+  "model_type": "dpt",
+  "neck_hidden_sizes": [16, 24, 32, 40],
+  "neck_ignore_stages": [],
+  "num_attention_heads": 2,
+  "num_channels": 3,
+  "num_hidden_layers": 4,
+  "patch_size": 16,
+  "qkv_bias": true,
+  "readout_type": "project",
+  "reassemble_factors": [4, 2, 1, 0.5],
+  "use_batch_norm_in_fusion_residual": false,
+  "use_bias_in_fusion_residual": null
+}"#;

@@ -402,6 +402,20 @@ impl Weights {
     }
 }
 
+impl Weights {
+    /// Stored copies of the values [`Weights::random`]`(seed)` hands out for `keys` (e.g.
+    /// [`Weights::requested`] of a model built from it): saved with [`Weights::save`], they
+    /// give a model folder that loads into the same network as the in-memory random one.
+    pub fn random_values(seed: u64, keys: &[KeyShape]) -> Result<Weights> {
+        let mut w = Weights::new(&format!("random weights (seed {seed})"));
+        for (k, shape) in keys {
+            let t = random_tensor(seed, k, shape);
+            w.insert(k, shape, t.data)?;
+        }
+        Ok(w)
+    }
+}
+
 /// The stand-in tensor of [`Weights::random`]: a splitmix64 stream seeded by `seed` and the
 /// key's FNV-1a hash, so a weight does not change when other keys are added.
 fn random_tensor(seed: u64, key: &str, shape: &[usize]) -> HostTensor {

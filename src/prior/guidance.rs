@@ -33,8 +33,9 @@ pub fn guided_eps(ctx: &Ctx, eps: &Tensor, grad: &Tensor, lambda: f64) -> Result
     ctx.sub(eps, &ctx.scale(grad, lambda as f32)?)
 }
 
-/// How the guidance gradient reaches x_t.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// How the guidance gradient reaches x_t (`"decoder"` / `"unet"` in configs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum GuidancePath {
     /// Through x̂₀ = (x_t − √(1−ᾱ)·ε̂)/√ᾱ with ε̂ held constant: ∇_{x_t} = ∇_{x̂₀}/√ᾱ (the
     /// paper's reading: only the decoder and the guidance networks are differentiated).

@@ -1,8 +1,10 @@
 //! Geometric priors for unseen views (paper §3.4): virtual camera trajectories between
 //! training views and depth warping (Eq. 12) with monocular-depth alignment.
 
+pub mod backend;
 pub mod ddim;
 pub mod gsd;
+pub mod gsd_step;
 pub mod guidance;
 pub mod mono_depth;
 pub mod schedule;

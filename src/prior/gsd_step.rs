@@ -1,0 +1,689 @@
+//! One Guidance Score Distillation step on tensors (RealisticDreamer §3.2–3.4, issue #17
+//! steps 2–7): rendered trajectory frames in, the gradient of λ_GSD·L_GSD on those frames
+//! out.
+//!
+//! 1. The frames [F, 3, H, W] in [0, 1] go to [−1, 1] and through the VAE encoder (with
+//!    gradient): z₀ = scaling_factor · posterior mean, a [1, F, 4, H/8, W/8] video latent.
+//! 2. [`super::gsd::gsd_update`] inverts z₀ to t − τ and t (Eq. 4–5), predicts ε̂ at both with
+//!    the SVD UNet in VP variables, corrects each with the guidance of Eq. 8–9 and returns the
+//!    Eq. 7 gradient on z₀. The UNet sees x_VP = c_in·x_EDM itself (concatenated with the
+//!    conditioning image's latents), timestep c_noise = ¼·ln σ with σ = √((1 − ᾱ)/ᾱ) of the
+//!    discrete training grid, and ε̂ = √(1 − ᾱ)·x_VP + √ᾱ·v̂ ([`super::schedule::vp_eps`]).
+//! 3. The guidance energy Σ η_i·D_i is measured on the VAE decoding of the clean estimate x̂₀:
+//!    the semantic term (Eq. 10–11) is the L1 distance of DINO features (or pixels) of decoded
+//!    frame s and of the second train image y^k; the depth term (Eq. 12–14) is
+//!    Σ_i (1 − PCC) of DPT depth of decoded frame i against the depth of y^j warped to
+//!    camera i, inside the warp mask. With neither term it is plain video SDS-DDIM (Eq. 6).
+//! 4. The gradient on z₀ goes back through the encoder to the frames (a VJP).
+//!
+//! What depends only on the train images (CLIP embedding and latents of y^j, the semantic
+//! target of y^k) is computed once per pair by [`condition`].
+
+use super::backend::GsdNets;
+use super::ddim::x0_estimate;
+use super::gsd::{gsd_update, sample_level, Omega, UpdateSettings};
+use super::guidance::{l1_distance, pearson_distance, GuidancePath};
+use super::svd_condition::{clip_embeds, SvdConditioning};
+use crate::nets::dpt::midas_input_size;
+use crate::nn::{AaFilter, Ctx, Tensor};
+use crate::rng::Rng;
+use anyhow::{bail, ensure, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::cell::{Cell, RefCell};
+
+/// What the semantic guidance (Eq. 10–11) compares between frame s and y^k.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Semantic {
+    /// DINO `last_hidden_state` (class token and patch tokens): the paper's term.
+    Dino,
+    /// The pixels themselves (the paper's "pixel-level guidance" ablation, Table 5).
+    Pixel,
+    /// No semantic term ("w/o second-camera guidance", Table 4).
+    Off,
+}
+
+/// The settings of the GSD prior (the `gsd` config section). Defaults and the reading of
+/// the paper behind each are documented per field; the paper leaves most numbers open.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GsdSettings {
+    /// λ_GSD of Eq. 15 (the paper gives no value): 1.
+    pub weight: f64,
+    /// ω(t) of Eq. 6–7: 1 − ᾱ_t, DreamFusion's SDS weighting (the paper does not say).
+    pub omega: Omega,
+    /// τ, the gap between the two compared levels: 50 (LucidDreamer's δ_T for ISM, which
+    /// Eq. 6 follows).
+    pub tau: usize,
+    /// K, the DDIM inversion steps from 0 to t − τ: 3.
+    pub inversion_steps: usize,
+    /// Levels t are drawn uniformly from [t_min, t_max] on the 1000-step grid: 20 … 500
+    /// (a prior refining a reconstruction, not generating from noise; DreamFusion's 0.02
+    /// lower end).
+    pub t_min: usize,
+    pub t_max: usize,
+    /// ρ_t of λ_t = γ(t)·ρ_t (Eq. 9), constant: 1.
+    pub rho: f64,
+    /// How the guidance gradient reaches x_t: through the decoder only (the paper's Eq. 8
+    /// with x̂₀ of Eq. 5 at fixed ε̂), or also through the UNet (FreeDoM style).
+    pub guidance_path: GuidancePath,
+    /// The semantic term (Eq. 10–11): DINO features by default.
+    pub semantic: Semantic,
+    /// η of the semantic term: 1.
+    pub eta_semantic: f64,
+    /// The warped-depth term (Eq. 12–14): on.
+    pub depth_guidance: bool,
+    /// η of the depth term: 1.
+    pub eta_depth: f64,
+    /// Classifier-free guidance across frames, as the SVD pipeline (min at frame 1 to max at
+    /// the last); both 1 (off): GSD's update already conditions on y^j, and CFG doubles the
+    /// UNet batch.
+    pub min_guidance_scale: f64,
+    pub max_guidance_scale: f64,
+    /// SVD's micro-conditioning, the pipeline's defaults: fps 7, motion bucket 127, noise
+    /// augmentation 0.02.
+    pub fps: u32,
+    pub motion_bucket_id: u32,
+    pub noise_aug_strength: f64,
+    /// Frames per VAE encoder pass (activation checkpointing per chunk; values do not depend
+    /// on it): 4.
+    pub encode_chunk: usize,
+    /// Frames decoded jointly by the temporal decoder (the pipeline's `decode_chunk_size`;
+    /// changes values when below the frame count): 14, img2vid's frame count.
+    pub decode_chunk: usize,
+}
+
+impl Default for GsdSettings {
+    fn default() -> Self {
+        let c = SvdConditioning::default();
+        GsdSettings {
+            weight: 1.0,
+            omega: Omega::OneMinusAlphaBar,
+            tau: 50,
+            inversion_steps: 3,
+            t_min: 20,
+            t_max: 500,
+            rho: 1.0,
+            guidance_path: GuidancePath::Decoder,
+            semantic: Semantic::Dino,
+            eta_semantic: 1.0,
+            depth_guidance: true,
+            eta_depth: 1.0,
+            min_guidance_scale: 1.0,
+            max_guidance_scale: 1.0,
+            fps: c.fps,
+            motion_bucket_id: c.motion_bucket_id,
+            noise_aug_strength: c.noise_aug_strength,
+            encode_chunk: 4,
+            decode_chunk: 14,
+        }
+    }
+}
+
+impl GsdSettings {
+    pub fn validate(&self) -> Result<()> {
+        let finite = |name: &str, v: f64| -> Result<()> {
+            ensure!(v.is_finite(), "gsd.{name} = {v} must be finite");
+            Ok(())
+        };
+        finite("weight", self.weight)?;
+        finite("rho", self.rho)?;
+        finite("eta_semantic", self.eta_semantic)?;
+        finite("eta_depth", self.eta_depth)?;
+        ensure!(self.tau >= 1, "gsd.tau must be at least 1");
+        ensure!(
+            self.inversion_steps >= 1,
+            "gsd.inversion_steps must be at least 1"
+        );
+        ensure!(
+            self.t_min <= self.t_max,
+            "gsd.t_min {} is above gsd.t_max {}",
+            self.t_min,
+            self.t_max
+        );
+        ensure!(
+            self.tau <= self.t_min,
+            "gsd.tau {} must not exceed gsd.t_min {} (t − τ ≥ 0)",
+            self.tau,
+            self.t_min
+        );
+        ensure!(
+            self.encode_chunk >= 1 && self.decode_chunk >= 1,
+            "gsd.encode_chunk and gsd.decode_chunk must be at least 1"
+        );
+        self.conditioning().validate().context("gsd settings")
+    }
+
+    /// The SVD conditioning these settings ask for.
+    pub fn conditioning(&self) -> SvdConditioning {
+        SvdConditioning {
+            fps: self.fps,
+            motion_bucket_id: self.motion_bucket_id,
+            noise_aug_strength: self.noise_aug_strength,
+            min_guidance_scale: self.min_guidance_scale,
+            max_guidance_scale: self.max_guidance_scale,
+        }
+    }
+
+    /// Whether any guidance term is on (otherwise the step is Eq. 6).
+    pub fn guided(&self) -> bool {
+        self.semantic != Semantic::Off || self.depth_guidance
+    }
+
+    /// A level t uniform in [t_min, t_max].
+    pub fn sample_t(&self, rng: &mut Rng) -> usize {
+        sample_level(rng, self.t_min, self.t_max)
+    }
+
+    fn update(&self) -> UpdateSettings {
+        UpdateSettings {
+            weight: self.weight,
+            omega: self.omega,
+            tau: self.tau,
+            inversion_steps: self.inversion_steps,
+            rho: self.rho,
+            path: self.guidance_path,
+        }
+    }
+}
+
+/// What one train-image pair contributes to every step on it (cache it per pair).
+pub struct GsdCondition {
+    /// CLIP image embedding of y^j as the UNet's `encoder_hidden_states` [B', 1, D] (B' = 2
+    /// under CFG, the zero embedding first).
+    pub image_embeddings: Tensor,
+    /// VAE posterior mode of the noise-augmented y^j [1, C, h, w] (unscaled, as the pipeline
+    /// feeds it), repeated over the frames at each step.
+    pub image_latents: Tensor,
+    /// [fps − 1, motion_bucket_id, noise_aug_strength] per row of B'.
+    pub added_time_ids: Vec<f32>,
+    /// DINO features [1, T, D] of y^k (Dino) or y^k itself [1, 3, H, W] (Pixel).
+    pub semantic_target: Option<Tensor>,
+    pub semantic: Semantic,
+    pub conditioning: SvdConditioning,
+    /// The prior's resolution (H, W).
+    pub size: (usize, usize),
+}
+
+fn check_picture(name: &str, t: &Tensor) -> Result<(usize, usize)> {
+    let s = t.shape();
+    ensure!(
+        s.len() == 4 && s[0] == 1 && s[1] == 3,
+        "{name} of shape {s:?}: expected [1, 3, H, W]"
+    );
+    Ok((s[2], s[3]))
+}
+
+/// The pair's conditioning: `y_j` (frame 1 of the trajectory) and `y_k` (frame s) at the
+/// prior's resolution, [1, 3, H, W] in [0, 1]; `aug_noise` standard normal of y_j's shape.
+pub fn condition(
+    ctx: &Ctx,
+    nets: &GsdNets,
+    settings: &GsdSettings,
+    y_j: &Tensor,
+    y_k: &Tensor,
+    aug_noise: &Tensor,
+) -> Result<GsdCondition> {
+    settings.validate()?;
+    let size = check_picture("y_j", y_j)?;
+    ensure!(
+        check_picture("y_k", y_k)? == size,
+        "y_k {:?} and y_j {:?} differ in size",
+        y_k.shape(),
+        y_j.shape()
+    );
+    ensure!(
+        aug_noise.shape() == y_j.shape(),
+        "augmentation noise {:?} does not match y_j {:?}",
+        aug_noise.shape(),
+        y_j.shape()
+    );
+    check_size(nets, size)?;
+    let _ng = ctx.no_grad();
+    let svd = &nets.svd;
+    let conditioning = settings.conditioning();
+    let embeds = clip_embeds(ctx, &svd.clip, &svd.feature_extractor, y_j)?;
+    // the pipeline's preprocess maps [0, 1] to [−1, 1] before the noise augmentation
+    let x = ctx.add_scalar(&ctx.scale(y_j, 2.0)?, -1.0)?;
+    let x = conditioning.noise_augment(ctx, &x, aug_noise)?;
+    let image_latents = svd.vae.encode(ctx, &x)?.mean;
+    let semantic_target = match settings.semantic {
+        Semantic::Dino => Some(dino_features(ctx, nets, y_k)?),
+        Semantic::Pixel => Some(y_k.detach()),
+        Semantic::Off => None,
+    };
+    Ok(GsdCondition {
+        image_embeddings: conditioning.encoder_hidden_states(ctx, &embeds)?,
+        image_latents,
+        added_time_ids: ctx.to_vec(&conditioning.added_time_ids(ctx, 1)?),
+        semantic_target,
+        semantic: settings.semantic,
+        conditioning,
+        size,
+    })
+}
+
+fn check_size(nets: &GsdNets, (h, w): (usize, usize)) -> Result<()> {
+    let d = nets.svd.downscale();
+    let down = 1 << (nets.svd.unet.config.block_out_channels.len() - 1);
+    ensure!(
+        h > 0 && w > 0 && h.is_multiple_of(d * down) && w.is_multiple_of(d * down),
+        "prior resolution {h}×{w} (H×W): both sides must be positive multiples of {} (the \
+         VAE's {d} pixels per latent times the UNet's downsampling {down})",
+        d * down
+    );
+    Ok(())
+}
+
+/// DINO `last_hidden_state` [N, T, D] of pictures [N, 3, H, W] in [0, 1], preprocessed as
+/// `ViTImageProcessor` does (bilinear antialiased resize to size×size, ImageNet
+/// normalisation); differentiable.
+pub fn dino_features(ctx: &Ctx, nets: &GsdNets, img: &Tensor) -> Result<Tensor> {
+    let s = nets.dino_size;
+    let x = resize_to(ctx, img, s, s, AaFilter::Bilinear)?;
+    let n = &nets.dino_norm;
+    let f = |v: &[f64; 3]| -> Result<Tensor> {
+        let v: Vec<f32> = v.iter().map(|&a| a as f32).collect();
+        ctx.from_slice(&v, &[1, 3, 1, 1])
+    };
+    let x = ctx.div(&ctx.sub(&x, &f(&n.mean)?)?, &f(&n.std)?)?;
+    nets.dino.forward(ctx, &x)
+}
+
+/// DPT relative inverse depth [N, oh, ow] of pictures [N, 3, H, W] in [0, 1]: the MiDaS
+/// input size ([`midas_input_size`], bicubic), DPT's normalisation to [−1, 1], the output
+/// resized bilinearly to (oh, ow); differentiable.
+pub fn dpt_depth(ctx: &Ctx, nets: &GsdNets, img: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
+    let (h, w) = (img.shape()[2], img.shape()[3]);
+    let (iw, ih) = midas_input_size(w, h, nets.dpt_size);
+    let x = resize_to(ctx, img, ih, iw, AaFilter::Bicubic)?;
+    let x = ctx.add_scalar(&ctx.scale(&x, 2.0)?, -1.0)?;
+    let d = nets.dpt.forward(ctx, &x)?;
+    let (n, dh, dw) = (d.shape()[0], d.shape()[1], d.shape()[2]);
+    if (dh, dw) == (oh, ow) {
+        return Ok(d);
+    }
+    let d = ctx.reshape(&d, &[n, 1, dh, dw])?;
+    let d = ctx.resize_bilinear(&d, oh, ow, false)?;
+    ctx.reshape(&d, &[n, oh, ow])
+}
+
+fn resize_to(ctx: &Ctx, x: &Tensor, oh: usize, ow: usize, f: AaFilter) -> Result<Tensor> {
+    if (x.shape()[2], x.shape()[3]) == (oh, ow) {
+        return Ok(x.clone());
+    }
+    ctx.resize_antialias(x, oh, ow, f)
+}
+
+/// The clean video latent z₀ = scaling_factor · mean of the VAE posterior of frames
+/// [F, 3, H, W] in [0, 1], as [1, F, C, H/8, W/8]; recorded when `frames` is tracked.
+pub fn encode_latents(
+    ctx: &Ctx,
+    nets: &GsdNets,
+    settings: &GsdSettings,
+    frames: &Tensor,
+) -> Result<Tensor> {
+    let vae = &nets.svd.vae;
+    let x = ctx.add_scalar(&ctx.scale(frames, 2.0)?, -1.0)?;
+    let post = vae.encode_checkpointed(ctx, &x, settings.encode_chunk)?;
+    let z = ctx.scale(&post.mean, vae.config.scaling_factor as f32)?;
+    let mut shape = vec![1];
+    shape.extend_from_slice(z.shape());
+    ctx.reshape(&z, &shape)
+}
+
+/// Frames [F, 3, H, W] in [0, 1] ((x + 1)/2, unclamped) of a video latent [1, F, C, h, w]
+/// (scaled, as z₀), decoded `decode_chunk` frames at a time as the pipeline does.
+pub fn decode_latents(
+    ctx: &Ctx,
+    nets: &GsdNets,
+    settings: &GsdSettings,
+    z: &Tensor,
+) -> Result<Tensor> {
+    let vae = &nets.svd.vae;
+    let s = z.shape();
+    ensure!(
+        s.len() == 5 && s[0] == 1,
+        "latents {s:?}: expected [1, F, C, h, w]"
+    );
+    let z = ctx.reshape(z, &s[1..])?;
+    let z = ctx.scale(&z, (1.0 / vae.config.scaling_factor) as f32)?;
+    let x = vae.decode_chunked_checkpointed(ctx, &z, settings.decode_chunk)?;
+    ctx.scale(&ctx.add_scalar(&x, 1.0)?, 0.5)
+}
+
+/// How often each network ran.
+#[derive(Debug, Default)]
+pub struct Calls {
+    pub unet: Cell<usize>,
+    pub dino: Cell<usize>,
+    pub dpt: Cell<usize>,
+}
+
+fn bump(c: &Cell<usize>) {
+    c.set(c.get() + 1);
+}
+
+/// ε̂ at x_VP [1, F, C, h, w] and grid level `level` from the SVD UNet's v-prediction (module
+/// docs), with the pipeline's frame-wise CFG when the condition has it; differentiable in x.
+pub fn predict_eps(
+    ctx: &Ctx,
+    nets: &GsdNets,
+    cond: &GsdCondition,
+    x_vp: &Tensor,
+    level: usize,
+    calls: &Calls,
+) -> Result<Tensor> {
+    let ab = nets.svd.scheduler.alphas_cumprod[level] as f64;
+    let sigma = super::schedule::sigma_of_alpha_bar(ab);
+    let c_noise = (0.25 * sigma.ln()) as f32;
+    let f = x_vp.shape()[1];
+    let k = &cond.conditioning;
+    let x = if k.cfg() {
+        ctx.concat(&[x_vp, x_vp], 0)?
+    } else {
+        x_vp.clone()
+    };
+    let image = k.frame_latents(ctx, &cond.image_latents, f)?;
+    let input = ctx.concat(&[&x, &image], 2)?;
+    bump(&calls.unet);
+    let v = nets.svd.unet.forward(
+        ctx,
+        &input,
+        &[c_noise],
+        &cond.image_embeddings,
+        &cond.added_time_ids,
+    )?;
+    let v = k.guide(ctx, &v)?;
+    super::schedule::vp_eps(ctx, x_vp, &v, ab)
+}
+
+/// The warped depth of y^j at each frame [F, h, w] and its 0/1 mask of the same shape.
+pub type Warped<'a> = (&'a Tensor, &'a Tensor);
+
+/// The guidance energy of one clean estimate and its parts.
+pub struct EnergyParts {
+    /// η_sem·D_sem + η_depth·D_depth, a scalar tensor (recorded when x̂₀ is tracked).
+    pub total: Tensor,
+    /// D_sem (Eq. 10–11), when on.
+    pub semantic: Option<f32>,
+    /// D_depth = Σ_i (1 − PCC_i) (Eq. 13–14), when on.
+    pub depth: Option<f32>,
+    /// The decoded frames [F, 3, H, W], detached.
+    pub frames: Tensor,
+}
+
+/// The guidance energy (module docs, step 3) of a clean estimate x̂₀ [1, F, C, h, w];
+/// `frame` is s (0-based). Errors when no term is on.
+#[allow(clippy::too_many_arguments)]
+pub fn guidance_energy(
+    ctx: &Ctx,
+    nets: &GsdNets,
+    settings: &GsdSettings,
+    cond: &GsdCondition,
+    frame: usize,
+    warped: Option<Warped>,
+    x0: &Tensor,
+    calls: &Calls,
+) -> Result<EnergyParts> {
+    ensure!(
+        settings.guided(),
+        "no guidance term is on (the step is Eq. 6)"
+    );
+    let images = decode_latents(ctx, nets, settings, x0)?;
+    let mut total: Option<Tensor> = None;
+    let mut add = |t: Tensor, eta: f64| -> Result<()> {
+        let t = ctx.scale(&t, eta as f32)?;
+        total = Some(match total.take() {
+            Some(a) => ctx.add(&a, &t)?,
+            None => t,
+        });
+        Ok(())
+    };
+    let mut semantic = None;
+    if settings.semantic != Semantic::Off {
+        let Some(target) = &cond.semantic_target else {
+            bail!("the condition has no semantic target: it was built with semantic off");
+        };
+        let img = ctx.narrow(&images, 0, frame, 1)?;
+        let feats = match settings.semantic {
+            Semantic::Dino => {
+                bump(&calls.dino);
+                dino_features(ctx, nets, &img)?
+            }
+            _ => img,
+        };
+        let d = l1_distance(ctx, &feats, target)?;
+        semantic = Some(ctx.scalar(&d)?);
+        add(d, settings.eta_semantic)?;
+    }
+    let mut depth = None;
+    if settings.depth_guidance {
+        let Some((target, mask)) = warped else {
+            bail!("depth guidance is on but no warped depth was given");
+        };
+        let (oh, ow) = (target.shape()[1], target.shape()[2]);
+        bump(&calls.dpt);
+        let d = dpt_depth(ctx, nets, &images, oh, ow)?;
+        let mut sum: Option<Tensor> = None;
+        for i in 0..d.shape()[0] {
+            let pick = |t: &Tensor| ctx.narrow(t, 0, i, 1);
+            let p = pearson_distance(ctx, &pick(&d)?, &pick(target)?, &pick(mask)?)?;
+            sum = Some(match sum.take() {
+                Some(a) => ctx.add(&a, &p)?,
+                None => p,
+            });
+        }
+        let d = sum.expect("at least one frame");
+        depth = Some(ctx.scalar(&d)?);
+        add(d, settings.eta_depth)?;
+    }
+    Ok(EnergyParts {
+        total: total.expect("a term is on"),
+        semantic,
+        depth,
+        frames: images.detach(),
+    })
+}
+
+/// The inputs of one step.
+pub struct StepInputs<'a> {
+    /// The rendered trajectory [F, 3, H, W] in [0, 1] at the prior's resolution (its own
+    /// graph, if any, is not used: the gradient is returned).
+    pub frames: &'a Tensor,
+    pub cond: &'a GsdCondition,
+    /// The frame index of v_k (0-based; F − 1 is the "limited trajectory" ablation).
+    pub s: usize,
+    /// Warped depth of y^j [F, h, w] and its 0/1 mask, for the depth term.
+    pub warped: Option<Warped<'a>>,
+    /// The level t on the training grid ([`GsdSettings::sample_t`]).
+    pub t: usize,
+    /// Standard-normal noise [1, F, C, h, w] the inversion starts from (ISM style), or none.
+    pub start_noise: Option<&'a Tensor>,
+    /// Also return the decoded x̂₀ at t (one more decode when no guidance runs).
+    pub preview: bool,
+}
+
+/// What one step reports (log.jsonl).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GsdTerms {
+    pub t: usize,
+    pub t_prev: usize,
+    /// ‖F_t − F_{t−τ}‖₂.
+    pub diff_norm: f32,
+    /// Σ η_i·D_i at x_t and x_{t−τ} (0 without guidance).
+    pub energy_t: f32,
+    pub energy_prev: f32,
+    /// D_sem and D_depth at x_t, when on.
+    pub semantic: Option<f32>,
+    pub depth: Option<f32>,
+    /// Share of pixels inside the warp mask, when a warped depth was given.
+    pub masked_share: Option<f32>,
+    pub unet_calls: usize,
+    pub dino_calls: usize,
+    pub dpt_calls: usize,
+}
+
+pub struct StepOutput {
+    /// ∂(λ_GSD·L_GSD)/∂frames [F, 3, H, W]: the encoder's VJP of `grad_z0`.
+    pub grad_frames: Tensor,
+    /// λ_GSD·ω(t)·(F_t − F_{t−τ}) [1, F, C, h, w] (Eq. 7).
+    pub grad_z0: Tensor,
+    pub terms: GsdTerms,
+    /// Decoded x̂₀ at t [F, 3, H, W] in [0, 1] (unclamped), when `preview` was asked.
+    pub x0_frames: Option<Tensor>,
+}
+
+fn check_inputs(nets: &GsdNets, s: &GsdSettings, inp: &StepInputs) -> Result<usize> {
+    let fs = inp.frames.shape();
+    let (h, w) = inp.cond.size;
+    ensure!(
+        fs.len() == 4 && fs[0] >= 1 && fs[1..] == [3, h, w],
+        "frames of shape {fs:?}: expected [F, 3, {h}, {w}] (the condition's size)"
+    );
+    let f = fs[0];
+    ensure!(
+        inp.s < f,
+        "frame s = {} (0-based) outside the {f} frames",
+        inp.s
+    );
+    let grid = nets.svd.scheduler.alphas_cumprod.len();
+    ensure!(
+        inp.t < grid && inp.t >= s.tau,
+        "level t = {} outside [τ = {}, {}]",
+        inp.t,
+        s.tau,
+        grid - 1
+    );
+    ensure!(
+        inp.cond.semantic == s.semantic,
+        "the condition was built for semantic {:?}, the settings ask for {:?}",
+        inp.cond.semantic,
+        s.semantic
+    );
+    ensure!(
+        inp.cond.conditioning == s.conditioning(),
+        "the condition was built with other SVD conditioning settings"
+    );
+    if let Some((d, m)) = inp.warped {
+        ensure!(
+            d.rank() == 3 && d.shape()[0] == f && m.shape() == d.shape(),
+            "warped depth {:?} and mask {:?}: expected [{f}, h, w] each",
+            d.shape(),
+            m.shape()
+        );
+    } else {
+        ensure!(
+            !s.depth_guidance,
+            "depth guidance is on but no warped depth was given (gsd.depth_guidance = false \
+             turns it off)"
+        );
+    }
+    Ok(f)
+}
+
+/// One GSD step (module docs).
+pub fn gsd_step(
+    ctx: &Ctx,
+    nets: &GsdNets,
+    settings: &GsdSettings,
+    inp: &StepInputs,
+) -> Result<StepOutput> {
+    settings.validate()?;
+    check_inputs(nets, settings, inp)?;
+    let _rec = ctx.enable_grad();
+    let frames = inp.frames.detach().with_grad();
+    let z0 = encode_latents(ctx, nets, settings, &frames)?;
+    if let Some(n) = inp.start_noise {
+        ensure!(
+            n.shape() == z0.shape(),
+            "start noise {:?} does not match the latents {:?}",
+            n.shape(),
+            z0.shape()
+        );
+    }
+    let calls = Calls::default();
+    let cond = inp.cond;
+    let t = inp.t;
+    // ε̂ at level t, kept for the preview
+    let at_t: RefCell<Option<(Tensor, Tensor)>> = RefCell::new(None);
+    let mut predict = |x: &Tensor, level: usize| -> Result<Tensor> {
+        let eps = predict_eps(ctx, nets, cond, x, level, &calls)?;
+        if level == t {
+            *at_t.borrow_mut() = Some((x.detach(), eps.detach()));
+        }
+        Ok(eps)
+    };
+    // the parts of each energy evaluated, totals detached
+    let parts: RefCell<Vec<EnergyParts>> = RefCell::new(Vec::new());
+    let mut energy = |x0: &Tensor| -> Result<Tensor> {
+        let e = guidance_energy(ctx, nets, settings, cond, inp.s, inp.warped, x0, &calls)?;
+        let total = e.total.clone();
+        parts.borrow_mut().push(EnergyParts {
+            total: total.detach(),
+            ..e
+        });
+        Ok(total)
+    };
+    let update = gsd_update(
+        ctx,
+        &settings.update(),
+        &z0,
+        &nets.svd.scheduler.alphas_cumprod,
+        t,
+        inp.start_noise,
+        &mut predict,
+        if settings.guided() {
+            Some(&mut energy as &mut super::gsd::Energy)
+        } else {
+            None
+        },
+    )?;
+    let grads = ctx.backward_with(&[(&z0, &update.grad_z0)])?;
+    let grad_frames = match grads.get(&frames) {
+        Some(g) => g.clone(),
+        None => ctx.zeros(frames.shape())?,
+    };
+    let parts = parts.into_inner();
+    // the first energy is the one at x_t (gsd_update guides x_t first)
+    let first = parts.into_iter().next();
+    let x0_frames = match (inp.preview, &first) {
+        (false, _) => None,
+        (true, Some(p)) => Some(p.frames.clone()),
+        (true, None) => {
+            let _ng = ctx.no_grad();
+            let Some((x, eps)) = at_t.borrow_mut().take() else {
+                bail!("internal: no prediction at level t");
+            };
+            let ab = nets.svd.scheduler.alphas_cumprod[t] as f64;
+            let x0 = x0_estimate(ctx, &x, &eps, ab)?;
+            Some(decode_latents(ctx, nets, settings, &x0)?)
+        }
+    };
+    let masked_share = match inp.warped {
+        Some((_, m)) => {
+            let v = ctx.to_vec(m);
+            Some((v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64) as f32)
+        }
+        None => None,
+    };
+    let (semantic, depth) = first.map_or((None, None), |p| (p.semantic, p.depth));
+    Ok(StepOutput {
+        grad_frames,
+        grad_z0: update.grad_z0,
+        terms: GsdTerms {
+            t: update.t,
+            t_prev: update.t_prev,
+            diff_norm: update.diff_norm,
+            energy_t: update.energy_t,
+            energy_prev: update.energy_prev,
+            semantic,
+            depth,
+            masked_share,
+            unet_calls: calls.unet.get(),
+            dino_calls: calls.dino.get(),
+            dpt_calls: calls.dpt.get(),
+        },
+        x0_frames,
+    })
+}

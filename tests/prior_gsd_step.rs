@@ -1,0 +1,586 @@
+//! One GSD step on the tiny backend (src/prior/gsd_step.rs) against independent references:
+//! the unguided step against Eq. 4–6 in float64 on the tiny UNet's own predictions, the
+//! guidance gradient (decoder and UNet paths) against central finite differences of the
+//! energy, each ablation switch against what it names, and the frames gradient against
+//! finite differences of the encoder.
+
+mod nn_common;
+
+use gsd::nn::{Ctx, Tensor};
+use gsd::prior::backend::GsdNets;
+use gsd::prior::ddim::{invert, x0_estimate, Levels};
+use gsd::prior::gsd::Omega;
+use gsd::prior::gsd_step::{
+    condition, encode_latents, gsd_step, guidance_energy, predict_eps, Calls, GsdCondition,
+    GsdSettings, Semantic, StepInputs,
+};
+use gsd::prior::guidance::{guidance_gradient, GuidancePath};
+
+/// Frames of the tests: 4 frames of 8×8 pixels (latents [1, 4, 4, 4, 4] with the tiny VAE).
+const F: usize = 4;
+const H: usize = 8;
+const W: usize = 8;
+
+fn upload(ctx: &Ctx, v: &[f64], shape: &[usize]) -> Tensor {
+    let v: Vec<f32> = v.iter().map(|&x| x as f32).collect();
+    ctx.from_slice(&v, shape).unwrap()
+}
+
+fn host(ctx: &Ctx, t: &Tensor) -> Vec<f64> {
+    ctx.to_vec(t).iter().map(|&x| x as f64).collect()
+}
+
+fn rand_t(ctx: &Ctx, shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
+    let n = shape.iter().product();
+    upload(ctx, &nn_common::rand(n, seed, lo, hi), shape)
+}
+
+/// Standard-normal-ish noise (sum of uniforms, unit variance).
+fn noise(ctx: &Ctx, shape: &[usize], seed: u64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let u = nn_common::rand(3 * n, seed, -1.0, 1.0);
+    let v: Vec<f64> = u.chunks(3).map(|c| c.iter().sum::<f64>()).collect();
+    upload(ctx, &v, shape)
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn max_rel(a: &[f64], b: &[f64]) -> f64 {
+    let m = b.iter().fold(0f64, |m, v| m.max(v.abs()));
+    a.iter().zip(b).fold(0f64, |e, (x, y)| e.max((x - y).abs())) / m
+}
+
+struct Scene {
+    ctx: Ctx,
+    nets: GsdNets,
+    frames: Tensor,
+    y_j: Tensor,
+    y_k: Tensor,
+    aug: Tensor,
+    depth: Tensor,
+    mask: Tensor,
+}
+
+fn scene() -> Scene {
+    let ctx = nn_common::ctx();
+    let nets = GsdNets::tiny(&ctx, 5).unwrap();
+    let frames = rand_t(&ctx, &[F, 3, H, W], 1, 0.15, 0.85);
+    let y_j = rand_t(&ctx, &[1, 3, H, W], 2, 0.1, 0.9);
+    let y_k = rand_t(&ctx, &[1, 3, H, W], 3, 0.1, 0.9);
+    let aug = noise(&ctx, &[1, 3, H, W], 4);
+    let depth = rand_t(&ctx, &[F, H, W], 5, 0.5, 3.0);
+    // a warp mask with holes
+    let m: Vec<f64> = nn_common::rand(F * H * W, 6, 0.0, 1.0)
+        .iter()
+        .map(|&u| if u < 0.2 { 0.0 } else { 1.0 })
+        .collect();
+    let mask = upload(&ctx, &m, &[F, H, W]);
+    Scene {
+        ctx,
+        nets,
+        frames,
+        y_j,
+        y_k,
+        aug,
+        depth,
+        mask,
+    }
+}
+
+impl Scene {
+    fn cond(&self, s: &GsdSettings) -> GsdCondition {
+        condition(&self.ctx, &self.nets, s, &self.y_j, &self.y_k, &self.aug).unwrap()
+    }
+}
+
+fn unguided() -> GsdSettings {
+    GsdSettings {
+        semantic: Semantic::Off,
+        depth_guidance: false,
+        inversion_steps: 2,
+        tau: 40,
+        t_min: 50,
+        weight: 0.7,
+        omega: Omega::Sigma,
+        ..GsdSettings::default()
+    }
+}
+
+/// The DDIM inversion of Eq. 4–5 in float64: x₀ = √ᾱ₀·z₀ + √(1 − ᾱ₀)·n, K even steps (levels
+/// round(i·(t − τ)/K)) then one to t, ε̂ from the tiny UNet at the float64 state rounded to
+/// f32. Returns (x_{t−τ}, x_t, ε̂_{t−τ}).
+#[allow(clippy::too_many_arguments)]
+fn invert_f64(
+    sc: &Scene,
+    cond: &GsdCondition,
+    z0: &[f64],
+    start: Option<&[f64]>,
+    t_prev: usize,
+    t: usize,
+    k: usize,
+    shape: &[usize],
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let ctx = &sc.ctx;
+    let ab = |i: usize| sc.nets.svd.scheduler.alphas_cumprod[i] as f64;
+    let eps = |x: &[f64], level: usize| -> Vec<f64> {
+        let _ng = ctx.no_grad();
+        let e = predict_eps(
+            ctx,
+            &sc.nets,
+            cond,
+            &upload(ctx, x, shape),
+            level,
+            &Calls::default(),
+        );
+        host(ctx, &e.unwrap())
+    };
+    let step = |x: &[f64], e: &[f64], a: f64, b: f64| -> Vec<f64> {
+        x.iter()
+            .zip(e)
+            .map(|(&x, &e)| {
+                let x0 = (x - (1.0 - a).sqrt() * e) / a.sqrt();
+                b.sqrt() * x0 + (1.0 - b).sqrt() * e
+            })
+            .collect()
+    };
+    let mut x: Vec<f64> = match start {
+        Some(n) => z0
+            .iter()
+            .zip(n)
+            .map(|(&z, &n)| ab(0).sqrt() * z + (1.0 - ab(0)).sqrt() * n)
+            .collect(),
+        None => z0.iter().map(|&z| ab(0).sqrt() * z).collect(),
+    };
+    let mut levels: Vec<usize> = (0..=k)
+        .map(|i| ((i * t_prev) as f64 / k as f64).round() as usize)
+        .collect();
+    levels.dedup();
+    for w in levels.windows(2) {
+        x = step(&x, &eps(&x, w[0]), ab(w[0]), ab(w[1]));
+    }
+    let e_prev = eps(&x, t_prev);
+    let x_t = step(&x, &e_prev, ab(t_prev), ab(t));
+    (x, x_t, e_prev)
+}
+
+#[test]
+fn unguided_step_is_eq6_in_float64() {
+    let sc = scene();
+    let ctx = &sc.ctx;
+    let s = unguided();
+    let cond = sc.cond(&s);
+    let (t, k) = (300, s.inversion_steps);
+    let start = noise(ctx, &[1, F, 4, H / 2, W / 2], 7);
+    let out = gsd_step(
+        ctx,
+        &sc.nets,
+        &s,
+        &StepInputs {
+            frames: &sc.frames,
+            cond: &cond,
+            s: 2,
+            warped: None,
+            t,
+            start_noise: Some(&start),
+            preview: false,
+        },
+    )
+    .unwrap();
+    let z0 = {
+        let _ng = ctx.no_grad();
+        encode_latents(ctx, &sc.nets, &s, &sc.frames).unwrap()
+    };
+    let shape = z0.shape().to_vec();
+    let (_, x_t, e_prev) = invert_f64(
+        &sc,
+        &cond,
+        &host(ctx, &z0),
+        Some(&host(ctx, &start)),
+        t - s.tau,
+        t,
+        k,
+        &shape,
+    );
+    let e_t = host(ctx, &{
+        let _ng = ctx.no_grad();
+        predict_eps(
+            ctx,
+            &sc.nets,
+            &cond,
+            &upload(ctx, &x_t, &shape),
+            t,
+            &Calls::default(),
+        )
+        .unwrap()
+    });
+    let ab_t = sc.nets.svd.scheduler.alphas_cumprod[t] as f64;
+    let omega = ((1.0 - ab_t) / ab_t).sqrt();
+    let want: Vec<f64> = e_t
+        .iter()
+        .zip(&e_prev)
+        .map(|(a, b)| s.weight * omega * (a - b))
+        .collect();
+    let got = host(ctx, &out.grad_z0);
+    let err = max_rel(&got, &want);
+    let norm = e_t
+        .iter()
+        .zip(&e_prev)
+        .map(|(a, b)| (a - b).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    eprintln!(
+        "Eq. 6: grad_z0 max rel err {err:.2e}, ‖ε_t − ε_prev‖ {norm:.4} (step {}), terms {:?}",
+        out.terms.diff_norm, out.terms
+    );
+    assert!(err < 1e-4, "grad_z0 vs float64 Eq. 6: {err:.2e}");
+    assert!(((out.terms.diff_norm as f64) - norm).abs() < 1e-4 * norm);
+    // both guidance terms off: no DINO, no DPT, no energy; K steps + ε̂_{t−τ} + ε̂_t
+    let tm = &out.terms;
+    assert_eq!((tm.dino_calls, tm.dpt_calls, tm.unet_calls), (0, 0, k + 2));
+    assert_eq!((tm.energy_t, tm.energy_prev), (0.0, 0.0));
+    assert_eq!((tm.semantic, tm.depth, tm.masked_share), (None, None, None));
+    assert_eq!((tm.t, tm.t_prev), (t, t - s.tau));
+    assert!(out.x0_frames.is_none());
+}
+
+#[test]
+fn inversion_on_the_tiny_unet_is_eq4_in_float64() {
+    let sc = scene();
+    let ctx = &sc.ctx;
+    let s = unguided();
+    let cond = sc.cond(&s);
+    let z0 = {
+        let _ng = ctx.no_grad();
+        encode_latents(ctx, &sc.nets, &s, &sc.frames).unwrap()
+    };
+    let shape = z0.shape().to_vec();
+    let ab = &sc.nets.svd.scheduler.alphas_cumprod;
+    let (t_prev, t, k) = (550, 600, 3);
+    let calls = Calls::default();
+    let inv = invert(
+        ctx,
+        &z0,
+        ab,
+        Levels {
+            t_prev,
+            t,
+            steps: k,
+        },
+        None,
+        &mut |x, level| predict_eps(ctx, &sc.nets, &cond, x, level, &calls),
+    )
+    .unwrap();
+    assert_eq!(calls.unet.get(), k + 1);
+    let (x_prev, x_t, e_prev) = invert_f64(&sc, &cond, &host(ctx, &z0), None, t_prev, t, k, &shape);
+    let errs = [
+        max_rel(&host(ctx, &inv.x_prev), &x_prev),
+        max_rel(&host(ctx, &inv.x_t), &x_t),
+        max_rel(&host(ctx, &inv.eps_prev), &e_prev),
+    ];
+    eprintln!(
+        "inversion vs float64: x_prev {:.2e}, x_t {:.2e}, eps {:.2e}",
+        errs[0], errs[1], errs[2]
+    );
+    assert!(errs.iter().all(|&e| e < 2e-5), "{errs:?}");
+}
+
+fn guided() -> GsdSettings {
+    GsdSettings {
+        semantic: Semantic::Dino,
+        depth_guidance: true,
+        eta_semantic: 0.5,
+        eta_depth: 2.0,
+        inversion_steps: 1,
+        tau: 40,
+        t_min: 50,
+        ..GsdSettings::default()
+    }
+}
+
+/// ⟨∇_{x_t} E, δ⟩ from [`guidance_gradient`] against the central difference of E(x̂₀(x_t ± hδ))
+/// along a random δ, with ε̂ fixed (decoder path) or recomputed (UNet path).
+fn check_guidance_gradient(path: GuidancePath, semantic: Semantic, depth_guidance: bool, tol: f64) {
+    let sc = scene();
+    let ctx = &sc.ctx;
+    let s = GsdSettings {
+        guidance_path: path,
+        semantic,
+        depth_guidance,
+        ..guided()
+    };
+    let cond = sc.cond(&s);
+    let level = 300;
+    let ab = sc.nets.svd.scheduler.alphas_cumprod[level] as f64;
+    let shape = [1, F, 4, H / 2, W / 2];
+    let x_t = noise(ctx, &shape, 8);
+    let calls = Calls::default();
+    let warped = Some((&sc.depth, &sc.mask));
+    let energy_at =
+        |x0: &Tensor| guidance_energy(ctx, &sc.nets, &s, &cond, 1, warped, x0, &calls).unwrap();
+    let (g, value, eps) = guidance_gradient(
+        ctx,
+        &x_t,
+        ab,
+        path,
+        &mut |x| predict_eps(ctx, &sc.nets, &cond, x, level, &calls),
+        &mut |x0| Ok(energy_at(x0).total),
+    )
+    .unwrap();
+    let n = F * 4 * (H / 2) * (W / 2);
+    let delta = nn_common::rand(n, 9, -1.0, 1.0);
+    let analytic = dot(&host(ctx, &g), &delta);
+    let e_of = |sign: f64, h: f64| -> f64 {
+        let _ng = ctx.no_grad();
+        let xv: Vec<f64> = host(ctx, &x_t)
+            .iter()
+            .zip(&delta)
+            .map(|(x, d)| x + sign * h * d)
+            .collect();
+        let x = upload(ctx, &xv, &shape);
+        let e = match path {
+            GuidancePath::Decoder => eps.clone(),
+            GuidancePath::Unet => predict_eps(ctx, &sc.nets, &cond, &x, level, &calls).unwrap(),
+        };
+        let x0 = x0_estimate(ctx, &x, &e, ab).unwrap();
+        ctx.scalar(&energy_at(&x0).total).unwrap() as f64
+    };
+    let h = 2e-3;
+    let fd = (e_of(1.0, h) - e_of(-1.0, h)) / (2.0 * h);
+    let rel = (analytic - fd).abs() / fd.abs().max(1e-12);
+    eprintln!("{path:?}: E = {value:.5}, ⟨∇E, δ⟩ = {analytic:.6e}, central difference {fd:.6e}, rel {rel:.2e}");
+    assert!(fd.abs() > 1e-3, "the energy does not depend on x_t: {fd}");
+    assert!(
+        rel < tol,
+        "{path:?}: gradient {analytic} vs finite difference {fd}"
+    );
+}
+
+#[test]
+fn guidance_gradient_through_the_decoder_matches_finite_differences() {
+    // DINO (GELU, LayerNorm, softmax) is smooth: measured 8e-5
+    check_guidance_gradient(GuidancePath::Decoder, Semantic::Dino, false, 2e-3);
+    // the random tiny DPT's ReLUs make 1 − PCC piecewise smooth with many kinks: central
+    // differences of the depth energy scatter by ~1% over h ∈ [6e-4, 1e-2] and sit 1.5% from
+    // the gradient (a linear functional of the same DPT depth agrees to 5e-4, so the kinks,
+    // amplified by the PCC's normalisation, are what the tolerance covers)
+    check_guidance_gradient(GuidancePath::Decoder, Semantic::Off, true, 3e-2);
+}
+
+#[test]
+fn guidance_gradient_through_the_unet_matches_finite_differences() {
+    // measured 3e-4: the UNet is smooth (GroupNorm, SiLU, GELU, softmax)
+    check_guidance_gradient(GuidancePath::Unet, Semantic::Pixel, false, 2e-3);
+}
+
+fn run(
+    sc: &Scene,
+    s: &GsdSettings,
+    frame: usize,
+    warped: bool,
+) -> gsd::prior::gsd_step::StepOutput {
+    let cond = sc.cond(s);
+    gsd_step(
+        &sc.ctx,
+        &sc.nets,
+        s,
+        &StepInputs {
+            frames: &sc.frames,
+            cond: &cond,
+            s: frame,
+            warped: warped.then_some((&sc.depth, &sc.mask)),
+            t: 250,
+            start_noise: None,
+            preview: true,
+        },
+    )
+    .unwrap()
+}
+
+/// mean |frame − y| over the pixels of one decoded frame, in float64.
+fn pixel_l1(ctx: &Ctx, frames: &Tensor, frame: usize, y: &Tensor) -> f64 {
+    let a = host(ctx, frames);
+    let b = host(ctx, y);
+    let n = b.len();
+    a[frame * n..(frame + 1) * n]
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .sum::<f64>()
+        / n as f64
+}
+
+#[test]
+fn full_guidance_runs_each_network_and_sums_the_terms() {
+    let sc = scene();
+    let s = guided();
+    let out = run(&sc, &s, 2, true);
+    let tm = &out.terms;
+    eprintln!("{tm:?}");
+    let k = s.inversion_steps;
+    assert_eq!((tm.unet_calls, tm.dino_calls, tm.dpt_calls), (k + 3, 2, 2));
+    let (sem, dep) = (tm.semantic.unwrap() as f64, tm.depth.unwrap() as f64);
+    let want = s.eta_semantic * sem + s.eta_depth * dep;
+    assert!((tm.energy_t as f64 - want).abs() < 1e-5 * want, "{tm:?}");
+    // Σ over 4 frames of 1 − PCC ∈ [0, 2]
+    assert!(dep > 0.0 && dep < 8.0 && sem > 0.0);
+    let share = host(&sc.ctx, &sc.mask).iter().sum::<f64>() / (F * H * W) as f64;
+    assert!((tm.masked_share.unwrap() as f64 - share).abs() < 1e-6);
+    assert_eq!(out.x0_frames.as_ref().unwrap().shape(), [F, 3, H, W]);
+    assert!(tm.diff_norm > 0.0);
+}
+
+#[test]
+fn semantic_off_runs_no_dino_and_leaves_the_depth_energy() {
+    let sc = scene();
+    let s = GsdSettings {
+        semantic: Semantic::Off,
+        ..guided()
+    };
+    let out = run(&sc, &s, 2, true);
+    let tm = &out.terms;
+    assert_eq!((tm.dino_calls, tm.dpt_calls), (0, 2));
+    assert_eq!(tm.semantic, None);
+    let want = s.eta_depth * tm.depth.unwrap() as f64;
+    assert!(
+        (tm.energy_t as f64 - want).abs() < 1e-6 * want.max(1.0),
+        "{tm:?}"
+    );
+}
+
+#[test]
+fn pixel_guidance_on_the_last_frame_runs_no_dino_and_no_dpt_without_depth() {
+    // pixel-level guidance, limited trajectory (v_k at the last frame), depth guidance off
+    let sc = scene();
+    let s = GsdSettings {
+        semantic: Semantic::Pixel,
+        depth_guidance: false,
+        ..guided()
+    };
+    let out = run(&sc, &s, F - 1, false);
+    let tm = &out.terms;
+    assert_eq!((tm.dino_calls, tm.dpt_calls), (0, 0));
+    assert_eq!((tm.depth, tm.masked_share), (None, None));
+    // D_sem is the L1 of decoded frame F − 1 (the x̂₀ at t) against y^k
+    let want = pixel_l1(&sc.ctx, out.x0_frames.as_ref().unwrap(), F - 1, &sc.y_k);
+    let sem = tm.semantic.unwrap() as f64;
+    eprintln!("pixel D_sem {sem:.6} vs float64 {want:.6}");
+    assert!((sem - want).abs() < 1e-5 * want, "{sem} vs {want}");
+    assert!((tm.energy_t as f64 - s.eta_semantic * sem).abs() < 1e-6);
+}
+
+#[test]
+fn frames_gradient_is_the_encoder_vjp_of_the_latent_gradient() {
+    let sc = scene();
+    let ctx = &sc.ctx;
+    let s = GsdSettings {
+        inversion_steps: 1,
+        ..unguided()
+    };
+    let cond = sc.cond(&s);
+    let out = gsd_step(
+        ctx,
+        &sc.nets,
+        &s,
+        &StepInputs {
+            frames: &sc.frames,
+            cond: &cond,
+            s: 1,
+            warped: None,
+            t: 200,
+            start_noise: None,
+            preview: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(out.grad_frames.shape(), [F, 3, H, W]);
+    assert_eq!(out.x0_frames.as_ref().unwrap().shape(), [F, 3, H, W]);
+    let g = host(ctx, &out.grad_z0);
+    let n = F * 3 * H * W;
+    let delta = nn_common::rand(n, 10, -1.0, 1.0);
+    let analytic = dot(&host(ctx, &out.grad_frames), &delta);
+    let f0 = host(ctx, &sc.frames);
+    let proj = |sign: f64, h: f64| -> f64 {
+        let _ng = ctx.no_grad();
+        let v: Vec<f64> = f0
+            .iter()
+            .zip(&delta)
+            .map(|(x, d)| x + sign * h * d)
+            .collect();
+        let z = encode_latents(ctx, &sc.nets, &s, &upload(ctx, &v, &[F, 3, H, W])).unwrap();
+        dot(&host(ctx, &z), &g)
+    };
+    // Richardson extrapolation of two central differences cancels their h² error (the tiny
+    // encoder's GroupNorms over 16-pixel groups are strongly curved)
+    let central = |h: f64| (proj(1.0, h) - proj(-1.0, h)) / (2.0 * h);
+    let (c1, c2) = (central(4e-3), central(2e-3));
+    let fd = (4.0 * c2 - c1) / 3.0;
+    eprintln!("central differences h 4e-3: {c1:.6e}, 2e-3: {c2:.6e}");
+    let rel = (analytic - fd).abs() / fd.abs();
+    eprintln!("⟨grad_frames, δ⟩ {analytic:.6e}, central difference of ⟨encode, grad_z0⟩ {fd:.6e}, rel {rel:.2e}");
+    assert!(fd.abs() > 1e-6);
+    assert!(rel < 2e-3, "{analytic} vs {fd}");
+}
+
+#[test]
+fn bad_inputs_are_refused_before_any_network_runs() {
+    let sc = scene();
+    let ctx = &sc.ctx;
+    let s = guided();
+    let cond = sc.cond(&s);
+    let base = StepInputs {
+        frames: &sc.frames,
+        cond: &cond,
+        s: 1,
+        warped: Some((&sc.depth, &sc.mask)),
+        t: 250,
+        start_noise: None,
+        preview: false,
+    };
+    let err = |inp: StepInputs, s: &GsdSettings| -> String {
+        format!("{:#}", gsd_step(ctx, &sc.nets, s, &inp).err().unwrap())
+    };
+    let e = err(StepInputs { s: F, ..base }, &s);
+    assert!(e.contains("frame s"), "{e}");
+    let e = err(
+        StepInputs {
+            warped: None,
+            ..base
+        },
+        &s,
+    );
+    assert!(e.contains("no warped depth"), "{e}");
+    let e = err(StepInputs { t: 10, ..base }, &s);
+    assert!(e.contains("level t"), "{e}");
+    let small = rand_t(ctx, &[F, 3, H, W / 2], 11, 0.0, 1.0);
+    let e = err(
+        StepInputs {
+            frames: &small,
+            ..base
+        },
+        &s,
+    );
+    assert!(e.contains("frames of shape"), "{e}");
+    let pixel = GsdSettings {
+        semantic: Semantic::Pixel,
+        ..guided()
+    };
+    let e = err(StepInputs { ..base }, &pixel);
+    assert!(e.contains("semantic"), "{e}");
+    let bad = GsdSettings {
+        t_min: 600,
+        t_max: 500,
+        ..guided()
+    };
+    assert!(bad.validate().is_err());
+    // the settings round-trip through serde with their snake_case names
+    let j = serde_json::to_string(&GsdSettings::default()).unwrap();
+    assert!(j.contains("\"guidance_path\":\"decoder\"") && j.contains("\"semantic\":\"dino\""));
+    let back: GsdSettings = serde_json::from_str(&j).unwrap();
+    assert_eq!(back, GsdSettings::default());
+    let partial: GsdSettings =
+        serde_json::from_str(r#"{"semantic": "pixel", "guidance_path": "unet"}"#).unwrap();
+    assert_eq!(partial.semantic, Semantic::Pixel);
+    assert_eq!(partial.guidance_path, GuidancePath::Unet);
+}
