@@ -574,6 +574,7 @@ fn bad_inputs_are_refused_before_any_network_runs() {
         ..guided()
     };
     assert!(bad.validate().is_err());
+    GsdSettings::default().validate().unwrap();
     // the settings round-trip through serde with their snake_case names
     let j = serde_json::to_string(&GsdSettings::default()).unwrap();
     assert!(j.contains("\"guidance_path\":\"decoder\"") && j.contains("\"semantic\":\"dino\""));
@@ -583,4 +584,64 @@ fn bad_inputs_are_refused_before_any_network_runs() {
         serde_json::from_str(r#"{"semantic": "pixel", "guidance_path": "unet"}"#).unwrap();
     assert_eq!(partial.semantic, Semantic::Pixel);
     assert_eq!(partial.guidance_path, GuidancePath::Unet);
+}
+
+#[test]
+fn classifier_free_guidance_mixes_the_unconditional_prediction_per_frame() {
+    let sc = scene();
+    let ctx = &sc.ctx;
+    let s = GsdSettings {
+        min_guidance_scale: 1.5,
+        max_guidance_scale: 3.0,
+        ..unguided()
+    };
+    let cond = sc.cond(&s);
+    assert_eq!(cond.image_embeddings.shape()[0], 2, "CFG doubles the batch");
+    let level = 400;
+    let shape = [1, F, 4, H / 2, W / 2];
+    let x = noise(ctx, &shape, 12);
+    let _ng = ctx.no_grad();
+    let calls = Calls::default();
+    let got = host(
+        ctx,
+        &predict_eps(ctx, &sc.nets, &cond, &x, level, &calls).unwrap(),
+    );
+    assert_eq!(calls.unet.get(), 1, "one UNet call for both halves");
+    // the two halves by hand: zero embedding and zero image latents for the unconditional one
+    let unet = &sc.nets.svd.unet;
+    let sigma = ((1.0 - sc.nets.svd.scheduler.alphas_cumprod[level] as f64)
+        / sc.nets.svd.scheduler.alphas_cumprod[level] as f64)
+        .sqrt();
+    let c_noise = (0.25 * sigma.ln()) as f32;
+    let ids = &cond.added_time_ids[..3];
+    let half = |emb: &Tensor, lat: &Tensor| -> Vec<f64> {
+        let lat = ctx
+            .expand(&ctx.reshape(lat, &[1, 1, 4, H / 2, W / 2]).unwrap(), &shape)
+            .unwrap();
+        let input = ctx.concat(&[&x, &lat], 2).unwrap();
+        host(
+            ctx,
+            &unet.forward(ctx, &input, &[c_noise], emb, ids).unwrap(),
+        )
+    };
+    let emb_c = ctx.narrow(&cond.image_embeddings, 0, 1, 1).unwrap();
+    let v_c = half(&emb_c, &cond.image_latents);
+    let v_u = half(
+        &ctx.zeros(emb_c.shape()).unwrap(),
+        &ctx.zeros(cond.image_latents.shape()).unwrap(),
+    );
+    let ab = sc.nets.svd.scheduler.alphas_cumprod[level] as f64;
+    let xv = host(ctx, &x);
+    let per_frame = xv.len() / F;
+    let want: Vec<f64> = (0..xv.len())
+        .map(|i| {
+            let f = i / per_frame;
+            let g = 1.5 + (3.0 - 1.5) * f as f64 / (F - 1) as f64;
+            let v = v_u[i] + g * (v_c[i] - v_u[i]);
+            (1.0 - ab).sqrt() * xv[i] + ab.sqrt() * v
+        })
+        .collect();
+    let err = max_rel(&got, &want);
+    eprintln!("CFG ε̂ vs the halves by hand: {err:.2e}");
+    assert!(err < 1e-5, "{err}");
 }

@@ -57,9 +57,9 @@ pub struct GsdSettings {
     pub tau: usize,
     /// K, the DDIM inversion steps from 0 to t − τ: 3.
     pub inversion_steps: usize,
-    /// Levels t are drawn uniformly from [t_min, t_max] on the 1000-step grid: 20 … 500
-    /// (a prior refining a reconstruction, not generating from noise; DreamFusion's 0.02
-    /// lower end).
+    /// Levels t are drawn uniformly from [t_min, t_max] on the 1000-step grid: 50 … 500
+    /// (a prior refining a reconstruction, not generating from noise, so the upper half of
+    /// the grid is left out; t_min ≥ τ keeps t − τ on the grid).
     pub t_min: usize,
     pub t_max: usize,
     /// ρ_t of λ_t = γ(t)·ρ_t (Eq. 9), constant: 1.
@@ -101,7 +101,7 @@ impl Default for GsdSettings {
             omega: Omega::OneMinusAlphaBar,
             tau: 50,
             inversion_steps: 3,
-            t_min: 20,
+            t_min: 50,
             t_max: 500,
             rho: 1.0,
             guidance_path: GuidancePath::Decoder,
