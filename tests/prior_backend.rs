@@ -207,6 +207,8 @@ fn tiny_folders_load_into_the_same_networks() {
     assert_eq!(loaded.dpt_size, tiny.dpt_size);
     assert_eq!(loaded.dino_norm, tiny.dino_norm);
     assert_eq!(loaded.frames(), 4);
+    assert_eq!(loaded.resolution_multiple(), 4);
+    GsdNets::check_in(&Backend::Tiny { seed: 1 }, None).unwrap();
     assert_eq!(
         loaded.svd.scheduler.alphas_cumprod,
         tiny.svd.scheduler.alphas_cumprod

@@ -553,6 +553,14 @@ fn bad_inputs_are_refused_before_any_network_runs() {
     assert!(e.contains("no warped depth"), "{e}");
     let e = err(StepInputs { t: 10, ..base }, &s);
     assert!(e.contains("level t"), "{e}");
+    let odd = rand_t(ctx, &[1, 3, 6, 8], 13, 0.0, 1.0);
+    let e = format!(
+        "{:#}",
+        condition(ctx, &sc.nets, &s, &odd, &odd, &odd)
+            .err()
+            .unwrap()
+    );
+    assert!(e.contains("multiples of 4"), "{e}");
     let small = rand_t(ctx, &[F, 3, H, W / 2], 11, 0.0, 1.0);
     let e = err(
         StepInputs {

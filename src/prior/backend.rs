@@ -211,6 +211,13 @@ impl GsdNets {
     pub fn frames(&self) -> usize {
         self.svd.unet.config.num_frames
     }
+
+    /// What both sides of the prior's resolution must be a multiple of: the VAE's pixels per
+    /// latent times the UNet's downsampling (64 for SVD, 4 for the tiny backend).
+    pub fn resolution_multiple(&self) -> usize {
+        let down = 1 << (self.svd.unet.config.block_out_channels.len() - 1);
+        self.svd.downscale() * down
+    }
 }
 
 /// An SVD pipeline folder: model_index.json, every component folder sampling reads, a

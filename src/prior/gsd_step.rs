@@ -264,13 +264,11 @@ pub fn condition(
 }
 
 fn check_size(nets: &GsdNets, (h, w): (usize, usize)) -> Result<()> {
-    let d = nets.svd.downscale();
-    let down = 1 << (nets.svd.unet.config.block_out_channels.len() - 1);
+    let m = nets.resolution_multiple();
     ensure!(
-        h > 0 && w > 0 && h.is_multiple_of(d * down) && w.is_multiple_of(d * down),
-        "prior resolution {h}×{w} (H×W): both sides must be positive multiples of {} (the \
-         VAE's {d} pixels per latent times the UNet's downsampling {down})",
-        d * down
+        h > 0 && w > 0 && h.is_multiple_of(m) && w.is_multiple_of(m),
+        "prior resolution {h}×{w} (H×W): both sides must be positive multiples of {m} (the \
+         VAE's pixels per latent times the UNet's downsampling)"
     );
     Ok(())
 }
