@@ -50,6 +50,7 @@ fn probe(ctx: &Ctx, nets: &GsdNets) -> Vec<(&'static str, Vec<f32>)> {
         added_time_ids: ctx.to_vec(&conditioning.added_time_ids(ctx, 1).unwrap()),
         semantic_target: None,
         semantic: gsd::prior::gsd_step::Semantic::Off,
+        depth_j: None,
         conditioning,
         size: (8, 8),
     };

@@ -11,8 +11,8 @@ use gsd::prior::backend::GsdNets;
 use gsd::prior::ddim::{invert, x0_estimate, Levels};
 use gsd::prior::gsd::Omega;
 use gsd::prior::gsd_step::{
-    condition, encode_latents, gsd_step, guidance_energy, predict_eps, Calls, GsdCondition,
-    GsdSettings, Semantic, StepInputs,
+    condition, dpt_depth, encode_latents, gsd_step, guidance_energy, predict_eps, Calls,
+    GsdCondition, GsdSettings, Semantic, StepInputs,
 };
 use gsd::prior::guidance::{guidance_gradient, GuidancePath};
 
@@ -418,6 +418,16 @@ fn full_guidance_runs_each_network_and_sums_the_terms() {
     let out = run(&sc, &s, 2, true);
     let tm = &out.terms;
     eprintln!("{tm:?}");
+    // the condition carries y^j's DPT depth for the warp
+    let cond = sc.cond(&s);
+    let want = {
+        let _ng = sc.ctx.no_grad();
+        dpt_depth(&sc.ctx, &sc.nets, &sc.y_j, H, W).unwrap()
+    };
+    let dj = cond.depth_j.as_ref().unwrap();
+    assert_eq!(dj.shape(), [1, H, W]);
+    assert_eq!(sc.ctx.to_vec(dj), sc.ctx.to_vec(&want));
+    assert!(sc.cond(&unguided()).depth_j.is_none());
     let k = s.inversion_steps;
     assert_eq!((tm.unet_calls, tm.dino_calls, tm.dpt_calls), (k + 3, 2, 2));
     let (sem, dep) = (tm.semantic.unwrap() as f64, tm.depth.unwrap() as f64);

@@ -200,6 +200,11 @@ pub struct GsdCondition {
     /// DINO features [1, T, D] of y^k (Dino) or y^k itself [1, 3, H, W] (Pixel).
     pub semantic_target: Option<Tensor>,
     pub semantic: Semantic,
+    /// DPT relative inverse depth of y^j [1, H, W] at the prior's resolution (depth guidance
+    /// on): the map to warp to each trajectory camera (Eq. 12) for the warped-depth term;
+    /// warp it as is (inverse depth), since 1 − PCC is blind to scale and shift but not to
+    /// inversion.
+    pub depth_j: Option<Tensor>,
     pub conditioning: SvdConditioning,
     /// The prior's resolution (H, W).
     pub size: (usize, usize),
@@ -252,12 +257,17 @@ pub fn condition(
         Semantic::Pixel => Some(y_k.detach()),
         Semantic::Off => None,
     };
+    let depth_j = match settings.depth_guidance {
+        true => Some(dpt_depth(ctx, nets, y_j, size.0, size.1)?),
+        false => None,
+    };
     Ok(GsdCondition {
         image_embeddings: conditioning.encoder_hidden_states(ctx, &embeds)?,
         image_latents,
         added_time_ids: ctx.to_vec(&conditioning.added_time_ids(ctx, 1)?),
         semantic_target,
         semantic: settings.semantic,
+        depth_j,
         conditioning,
         size,
     })
