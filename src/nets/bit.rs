@@ -13,7 +13,6 @@
 //! - without "SAME" the stem pads the conv output by 1 *before* its GroupNorm.
 
 use super::layers::Activation;
-use super::vit::d3;
 use super::weights::Vb;
 use crate::nn::{Conv2d, Ctx, Tensor};
 use anyhow::{bail, ensure, Result};
@@ -21,58 +20,45 @@ use serde::Deserialize;
 
 /// `backbone_config` of a hybrid DPT (HF `BitConfig` field names and defaults).
 #[derive(Debug, Clone, Deserialize)]
+#[serde(default)]
 pub struct BitConfig {
-    #[serde(default = "preactivation")]
     pub layer_type: String,
     /// None, "SAME" or "VALID" (case-insensitive).
-    #[serde(default)]
     pub global_padding: Option<String>,
-    #[serde(default)]
     pub embedding_dynamic_padding: bool,
-    #[serde(default = "d64")]
     pub embedding_size: usize,
-    #[serde(default = "hidden_sizes")]
     pub hidden_sizes: Vec<usize>,
-    #[serde(default = "depths")]
     pub depths: Vec<usize>,
-    #[serde(default = "d32")]
     pub num_groups: usize,
-    #[serde(default = "relu")]
     pub hidden_act: String,
-    #[serde(default = "d3")]
     pub num_channels: usize,
-    #[serde(default = "one")]
     pub width_factor: usize,
-    #[serde(default = "d32")]
     pub output_stride: usize,
     /// Stage names ("stem", "stage1", …) whose maps are returned.
-    #[serde(default)]
     pub out_features: Option<Vec<String>>,
     /// The same as indices into ["stem", "stage1", …] (used when out_features is absent).
-    #[serde(default)]
     pub out_indices: Option<Vec<usize>>,
 }
 
-fn preactivation() -> String {
-    "preactivation".into()
-}
-fn d64() -> usize {
-    64
-}
-fn d32() -> usize {
-    32
-}
-fn one() -> usize {
-    1
-}
-fn relu() -> String {
-    "relu".into()
-}
-fn hidden_sizes() -> Vec<usize> {
-    vec![256, 512, 1024, 2048]
-}
-fn depths() -> Vec<usize> {
-    vec![3, 4, 6, 3]
+/// transformers' `BitConfig.__init__` defaults.
+impl Default for BitConfig {
+    fn default() -> Self {
+        BitConfig {
+            layer_type: "preactivation".into(),
+            global_padding: None,
+            embedding_dynamic_padding: false,
+            embedding_size: 64,
+            hidden_sizes: vec![256, 512, 1024, 2048],
+            depths: vec![3, 4, 6, 3],
+            num_groups: 32,
+            hidden_act: "relu".into(),
+            num_channels: 3,
+            width_factor: 1,
+            output_stride: 32,
+            out_features: None,
+            out_indices: None,
+        }
+    }
 }
 
 /// BiT's GroupNorm eps (`BitGroupNormActivation` default).

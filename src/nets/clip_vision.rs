@@ -217,18 +217,20 @@ impl ClipVisionModel {
 /// (transformers' `CLIPImageProcessor`); the resize and crop fields are not used by SVD,
 /// whose pipeline resizes itself ([`svd_clip_pixels`]).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct ClipImageProcessorConfig {
-    #[serde(default = "openai_mean")]
     pub image_mean: Vec<f64>,
-    #[serde(default = "openai_std")]
     pub image_std: Vec<f64>,
 }
 
-fn openai_mean() -> Vec<f64> {
-    vec![0.48145466, 0.4578275, 0.40821073]
-}
-fn openai_std() -> Vec<f64> {
-    vec![0.26862954, 0.26130258, 0.27577711]
+/// transformers' `OPENAI_CLIP_MEAN` / `OPENAI_CLIP_STD`, `CLIPImageProcessor`'s defaults.
+impl Default for ClipImageProcessorConfig {
+    fn default() -> Self {
+        ClipImageProcessorConfig {
+            image_mean: vec![0.48145466, 0.4578275, 0.40821073],
+            image_std: vec![0.26862954, 0.26130258, 0.27577711],
+        }
+    }
 }
 
 impl ClipImageProcessorConfig {

@@ -6,7 +6,7 @@ use super::hub::{read_config, ModelDir};
 use super::layers::{
     Activation, Block, LayerNorm, Linear, PatchEmbeddings, SelfAttention, ViTOutput,
 };
-use super::vit::{check_dims, d12, d3, d768, encode, gelu, yes};
+use super::vit::{check_dims, encode};
 use super::weights::{Loader, Vb, Weights};
 use crate::nn::{Ctx, Tensor};
 use anyhow::{ensure, Result};
@@ -14,42 +14,40 @@ use serde::Deserialize;
 
 /// `config.json` of a DINOv2 (Hugging Face field names and defaults).
 #[derive(Debug, Clone, Deserialize)]
+#[serde(default)]
 pub struct Dinov2Config {
-    #[serde(default = "d768")]
     pub hidden_size: usize,
-    #[serde(default = "d12")]
     pub num_hidden_layers: usize,
-    #[serde(default = "d12")]
     pub num_attention_heads: usize,
-    #[serde(default = "four")]
     pub mlp_ratio: f64,
-    #[serde(default = "gelu")]
     pub hidden_act: String,
-    #[serde(default = "eps6")]
     pub layer_norm_eps: f64,
-    #[serde(default = "d224", deserialize_with = "super::vit::square_size")]
+    #[serde(deserialize_with = "super::vit::square_size")]
     pub image_size: usize,
-    #[serde(default = "d14", deserialize_with = "super::vit::square_size")]
+    #[serde(deserialize_with = "super::vit::square_size")]
     pub patch_size: usize,
-    #[serde(default = "d3")]
     pub num_channels: usize,
-    #[serde(default = "yes")]
     pub qkv_bias: bool,
-    #[serde(default)]
     pub use_swiglu_ffn: bool,
 }
 
-fn four() -> f64 {
-    4.0
-}
-fn eps6() -> f64 {
-    1e-6
-}
-fn d14() -> usize {
-    14
-}
-fn d224() -> usize {
-    224
+/// transformers' `Dinov2Config.__init__` defaults.
+impl Default for Dinov2Config {
+    fn default() -> Self {
+        Dinov2Config {
+            hidden_size: 768,
+            num_hidden_layers: 12,
+            num_attention_heads: 12,
+            mlp_ratio: 4.0,
+            hidden_act: "gelu".into(),
+            layer_norm_eps: 1e-6,
+            image_size: 224,
+            patch_size: 14,
+            num_channels: 3,
+            qkv_bias: true,
+            use_swiglu_ffn: false,
+        }
+    }
 }
 
 impl Dinov2Config {

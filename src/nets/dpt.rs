@@ -16,7 +16,7 @@
 use super::bit::{Bit, BitConfig};
 use super::hub::{read_config, ModelDir};
 use super::layers::{resize_position_table, Activation, Block, Linear, PatchEmbeddings, PosResize};
-use super::vit::{check_dims, d12, d16, d3, d768, eps12, gelu, square_size, yes};
+use super::vit::{check_dims, square_size};
 use super::weights::{Loader, Vb, Weights};
 use crate::nn::{Conv2d, Ctx, Tensor};
 use anyhow::{bail, ensure, Context, Result};
@@ -24,93 +24,73 @@ use serde::Deserialize;
 
 /// `config.json` of a DPT (Hugging Face field names; defaults as transformers' DPTConfig).
 #[derive(Debug, Clone, Deserialize)]
+#[serde(default)]
 pub struct DPTConfig {
-    #[serde(default = "d768")]
     pub hidden_size: usize,
-    #[serde(default = "d12")]
     pub num_hidden_layers: usize,
-    #[serde(default = "d12")]
     pub num_attention_heads: usize,
-    #[serde(default = "d3072")]
     pub intermediate_size: usize,
-    #[serde(default = "gelu")]
     pub hidden_act: String,
-    #[serde(default = "eps12")]
     pub layer_norm_eps: f64,
-    #[serde(default = "d384", deserialize_with = "square_size")]
+    #[serde(deserialize_with = "square_size")]
     pub image_size: usize,
-    #[serde(default = "d16", deserialize_with = "square_size")]
+    #[serde(deserialize_with = "square_size")]
     pub patch_size: usize,
-    #[serde(default = "d3")]
     pub num_channels: usize,
-    #[serde(default)]
     pub is_hybrid: bool,
-    #[serde(default = "yes")]
     pub qkv_bias: bool,
-    #[serde(default = "out_indices")]
     pub backbone_out_indices: Vec<usize>,
     /// "ignore", "add" or "project".
-    #[serde(default = "project")]
     pub readout_type: String,
-    #[serde(default = "factors")]
     pub reassemble_factors: Vec<f64>,
-    #[serde(default = "neck_sizes")]
     pub neck_hidden_sizes: Vec<usize>,
-    #[serde(default = "d256")]
     pub fusion_hidden_size: usize,
-    #[serde(default = "minus_one")]
     pub head_in_index: isize,
-    #[serde(default)]
     pub use_batch_norm_in_fusion_residual: bool,
     /// null: `not use_batch_norm_in_fusion_residual`.
-    #[serde(default)]
     pub use_bias_in_fusion_residual: Option<bool>,
-    #[serde(default)]
     pub add_projection: bool,
     /// Hybrid only: `[1, C, h, w]` of the BiT map the tokens are projected from (C is the
     /// projection's input width).
-    #[serde(default = "featmap")]
     pub backbone_featmap_shape: Option<Vec<usize>>,
     /// Hybrid only (transformers sets it to [] otherwise, whatever the file says).
-    #[serde(default = "ignore_stages")]
     pub neck_ignore_stages: Vec<usize>,
     /// The hybrid's BiT config (null: transformers' default BiT-R50 for DPT-Hybrid).
-    #[serde(default)]
     pub backbone_config: Option<serde_json::Value>,
     /// A timm / AutoBackbone name: not supported.
-    #[serde(default)]
     pub backbone: Option<String>,
 }
 
-fn d3072() -> usize {
-    3072
-}
-fn d384() -> usize {
-    384
-}
-fn d256() -> usize {
-    256
-}
-fn minus_one() -> isize {
-    -1
-}
-fn project() -> String {
-    "project".into()
-}
-fn out_indices() -> Vec<usize> {
-    vec![2, 5, 8, 11]
-}
-fn factors() -> Vec<f64> {
-    vec![4.0, 2.0, 1.0, 0.5]
-}
-fn neck_sizes() -> Vec<usize> {
-    vec![96, 192, 384, 768]
-}
-fn featmap() -> Option<Vec<usize>> {
-    Some(vec![1, 1024, 24, 24])
-}
-fn ignore_stages() -> Vec<usize> {
-    vec![0, 1]
+/// transformers' `DPTConfig.__init__` defaults.
+impl Default for DPTConfig {
+    fn default() -> Self {
+        DPTConfig {
+            hidden_size: 768,
+            num_hidden_layers: 12,
+            num_attention_heads: 12,
+            intermediate_size: 3072,
+            hidden_act: "gelu".into(),
+            layer_norm_eps: 1e-12,
+            image_size: 384,
+            patch_size: 16,
+            num_channels: 3,
+            is_hybrid: false,
+            qkv_bias: true,
+            backbone_out_indices: vec![2, 5, 8, 11],
+            readout_type: "project".into(),
+            reassemble_factors: vec![4.0, 2.0, 1.0, 0.5],
+            neck_hidden_sizes: vec![96, 192, 384, 768],
+            fusion_hidden_size: 256,
+            head_in_index: -1,
+            use_batch_norm_in_fusion_residual: false,
+            use_bias_in_fusion_residual: None,
+            add_projection: false,
+            backbone_featmap_shape: Some(vec![1, 1024, 24, 24]),
+            neck_ignore_stages: vec![0, 1],
+            backbone_config: None,
+            backbone: None,
+        }
+    }
 }
 
 /// The readout token's use in the neck (`readout_type`).

@@ -42,74 +42,43 @@ impl PerBlock {
 /// `unet/config.json` (diffusers field names and defaults; unknown fields such as
 /// `_class_name` are ignored).
 #[derive(Debug, Clone, Deserialize)]
+#[serde(default)]
 pub struct UNetSpatioTemporalConfig {
-    #[serde(default)]
     pub sample_size: Option<serde_json::Value>,
-    #[serde(default = "d8")]
     pub in_channels: usize,
-    #[serde(default = "d4")]
     pub out_channels: usize,
-    #[serde(default = "down_types")]
     pub down_block_types: Vec<String>,
-    #[serde(default = "up_types")]
     pub up_block_types: Vec<String>,
-    #[serde(default = "channels")]
     pub block_out_channels: Vec<usize>,
-    #[serde(default = "d256")]
     pub addition_time_embed_dim: usize,
-    #[serde(default = "d768")]
     pub projection_class_embeddings_input_dim: usize,
-    #[serde(default = "two")]
     pub layers_per_block: PerBlock,
-    #[serde(default = "d1024")]
     pub cross_attention_dim: PerBlock,
-    #[serde(default = "one")]
     pub transformer_layers_per_block: PerBlock,
-    #[serde(default = "heads")]
     pub num_attention_heads: PerBlock,
-    #[serde(default = "d25")]
     pub num_frames: usize,
 }
 
-fn d4() -> usize {
-    4
-}
-fn d8() -> usize {
-    8
-}
-fn d25() -> usize {
-    25
-}
-fn d256() -> usize {
-    256
-}
-fn d768() -> usize {
-    768
-}
-fn two() -> PerBlock {
-    PerBlock::One(2)
-}
-fn one() -> PerBlock {
-    PerBlock::One(1)
-}
-fn d1024() -> PerBlock {
-    PerBlock::One(1024)
-}
-fn heads() -> PerBlock {
-    PerBlock::Each(vec![5, 10, 20, 20])
-}
-fn channels() -> Vec<usize> {
-    vec![320, 640, 1280, 1280]
-}
-fn down_types() -> Vec<String> {
-    [CROSS_DOWN, CROSS_DOWN, CROSS_DOWN, DOWN]
-        .map(String::from)
-        .to_vec()
-}
-fn up_types() -> Vec<String> {
-    [UP, CROSS_UP, CROSS_UP, CROSS_UP]
-        .map(String::from)
-        .to_vec()
+/// The defaults of diffusers' `UNetSpatioTemporalConditionModel.__init__`.
+impl Default for UNetSpatioTemporalConfig {
+    fn default() -> Self {
+        let names = |n: [&str; 4]| n.map(String::from).to_vec();
+        UNetSpatioTemporalConfig {
+            sample_size: None,
+            in_channels: 8,
+            out_channels: 4,
+            down_block_types: names([CROSS_DOWN, CROSS_DOWN, CROSS_DOWN, DOWN]),
+            up_block_types: names([UP, CROSS_UP, CROSS_UP, CROSS_UP]),
+            block_out_channels: vec![320, 640, 1280, 1280],
+            addition_time_embed_dim: 256,
+            projection_class_embeddings_input_dim: 768,
+            layers_per_block: PerBlock::One(2),
+            cross_attention_dim: PerBlock::One(1024),
+            transformer_layers_per_block: PerBlock::One(1),
+            num_attention_heads: PerBlock::Each(vec![5, 10, 20, 20]),
+            num_frames: 25,
+        }
+    }
 }
 
 const CROSS_DOWN: &str = "CrossAttnDownBlockSpatioTemporal";

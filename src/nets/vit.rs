@@ -11,55 +11,37 @@ use serde::Deserialize;
 
 /// `config.json` of a ViT (Hugging Face field names; defaults as transformers' ViTConfig).
 #[derive(Debug, Clone, Deserialize)]
+#[serde(default)]
 pub struct ViTConfig {
-    #[serde(default = "d768")]
     pub hidden_size: usize,
-    #[serde(default = "d12")]
     pub num_hidden_layers: usize,
-    #[serde(default = "d12")]
     pub num_attention_heads: usize,
-    #[serde(default = "d3072")]
     pub intermediate_size: usize,
-    #[serde(default = "gelu")]
     pub hidden_act: String,
-    #[serde(default = "eps12")]
     pub layer_norm_eps: f64,
-    #[serde(default = "d224", deserialize_with = "square_size")]
+    #[serde(deserialize_with = "square_size")]
     pub image_size: usize,
-    #[serde(default = "d16", deserialize_with = "square_size")]
+    #[serde(deserialize_with = "square_size")]
     pub patch_size: usize,
-    #[serde(default = "d3")]
     pub num_channels: usize,
-    #[serde(default = "yes")]
     pub qkv_bias: bool,
 }
 
-pub(crate) fn d3() -> usize {
-    3
-}
-pub(crate) fn d12() -> usize {
-    12
-}
-pub(crate) fn d16() -> usize {
-    16
-}
-fn d224() -> usize {
-    224
-}
-pub(crate) fn d768() -> usize {
-    768
-}
-fn d3072() -> usize {
-    3072
-}
-pub(crate) fn gelu() -> String {
-    "gelu".into()
-}
-pub(crate) fn eps12() -> f64 {
-    1e-12
-}
-pub(crate) fn yes() -> bool {
-    true
+impl Default for ViTConfig {
+    fn default() -> Self {
+        ViTConfig {
+            hidden_size: 768,
+            num_hidden_layers: 12,
+            num_attention_heads: 12,
+            intermediate_size: 3072,
+            hidden_act: "gelu".into(),
+            layer_norm_eps: 1e-12,
+            image_size: 224,
+            patch_size: 16,
+            num_channels: 3,
+            qkv_bias: true,
+        }
+    }
 }
 
 /// An int or a square `[n, n]` pair (transformers accepts both for image/patch sizes).
