@@ -1,11 +1,11 @@
 //! `gsd depth` with the tiny DPT-Hybrid fixture on images of the synthetic scene: the maps it
 //! writes are what `gsd train --mono-depth DIR` loads (same stems, sizes, formats).
 
-mod nets_common;
+mod common;
 
+use common::nets::nn_fixture;
 use gsd::prior::mono_depth::{self, MonoDepthSource};
 use gsd::scene::npy::read_npy;
-use nets_common::fixture;
 
 fn gsd(args: &[&str]) -> anyhow::Result<()> {
     let mut all = vec!["gsd"];
@@ -30,12 +30,8 @@ fn depth_maps_load_as_mono_depth() {
         gsd::render::image::save_rgb(&p, &view.image, c.width, c.height, 3).unwrap();
         paths.push(p.to_str().unwrap().to_string());
     }
-    let weights = fixture("dpt_hybrid");
-    assert!(
-        weights.join("model.safetensors").is_file(),
-        "fixture {} is missing (tests/fixtures/nn is committed)",
-        weights.display()
-    );
+    nn_fixture("dpt_hybrid/model.safetensors");
+    let weights = nn_fixture("dpt_hybrid");
     let mut args = vec!["depth"];
     args.extend(paths.iter().map(String::as_str));
     args.extend([

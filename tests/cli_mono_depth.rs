@@ -2,6 +2,8 @@
 //! `gsd train --mono-depth DIR` takes; the run keeps its own copy, so `--resume` needs no DIR;
 //! bad input and `--prior gsd` fail with clear messages.
 
+mod common;
+
 use gsd::scene::npy::read_npy;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -125,7 +127,7 @@ fn dpt_estimates_the_maps_of_a_run() {
     let base = std::env::temp_dir().join(format!("gsd_cli_mono_dpt_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let run = base.join("run");
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/nn/dpt_hybrid");
+    let model = common::fixture("nn/dpt_hybrid");
     let spec = format!("dpt:{}", s(&model));
     ok(&[
         "train",

@@ -1,8 +1,9 @@
 //! `gsd nets check` and `gsd nets run` on the fixture networks.
 
-mod nets_common;
+mod common;
 
-use nets_common::*;
+use common::nets::*;
+use common::rel_err;
 
 fn gsd(args: &[&str]) -> anyhow::Result<()> {
     let mut all = vec!["gsd"];
@@ -21,10 +22,10 @@ fn check_lists_fixture_networks_and_fails_on_bad_ones() {
     let dir = tmp("check");
     let lp = dir.join("lpips_alex.safetensors");
     lpips_fixture_weights("lpips_alex").save(&lp, None).unwrap();
-    let dino = fixture("dino");
-    let dinov2 = fixture("dinov2");
-    let dpt = fixture("dpt_large");
-    let hybrid = fixture("dpt_hybrid");
+    let dino = nn_fixture("dino");
+    let dinov2 = nn_fixture("dinov2");
+    let dpt = nn_fixture("dpt_large");
+    let hybrid = nn_fixture("dpt_hybrid");
     gsd(&[
         "nets",
         "check",
@@ -41,7 +42,7 @@ fn check_lists_fixture_networks_and_fails_on_bad_ones() {
     ])
     .unwrap();
     // heads only, no trunk: reported, not a panic
-    let heads = fixture("lpips_alex/model.safetensors");
+    let heads = nn_fixture("lpips_alex/model.safetensors");
     let err = gsd(&["nets", "check", "--weights", heads.to_str().unwrap()]).unwrap_err();
     assert!(format!("{err:#}").contains("failed to load"), "{err:#}");
     std::fs::remove_dir_all(&dir).ok();
@@ -51,8 +52,8 @@ fn check_lists_fixture_networks_and_fails_on_bad_ones() {
 fn run_dino_and_lpips_reproduce_the_fixtures() {
     let dir = tmp("run");
     let out = dir.join("out.safetensors");
-    let input = fixture("dino/io_40x48.safetensors");
-    let weights = fixture("dino");
+    let input = nn_fixture("dino/io_40x48.safetensors");
+    let weights = nn_fixture("dino");
     gsd(&[
         "nets",
         "run",
@@ -71,13 +72,13 @@ fn run_dino_and_lpips_reproduce_the_fixtures() {
     assert!(e <= 1e-4, "dino via CLI rel err {e:.2e}");
 
     for (name, case) in [("dpt_large", "io_48x48"), ("dpt_hybrid", "io_64x64")] {
-        let input = fixture(&format!("{name}/{case}.safetensors"));
+        let input = nn_fixture(&format!("{name}/{case}.safetensors"));
         gsd(&[
             "nets",
             "run",
             "dpt",
             "--weights",
-            fixture(name).to_str().unwrap(),
+            nn_fixture(name).to_str().unwrap(),
             "--input",
             input.to_str().unwrap(),
             "--output",
@@ -92,7 +93,7 @@ fn run_dino_and_lpips_reproduce_the_fixtures() {
 
     let lp = dir.join("lpips_vgg.safetensors");
     lpips_fixture_weights("lpips_vgg").save(&lp, None).unwrap();
-    let input = fixture("lpips_vgg/io_48x40.safetensors");
+    let input = nn_fixture("lpips_vgg/io_48x40.safetensors");
     gsd(&[
         "nets",
         "run",
@@ -141,7 +142,7 @@ fn spec_weights(spec: &std::path::Path) -> gsd::nets::Weights {
 /// tiny UNet and VAE fixture configs with zero weights of their shapes, and the published
 /// scheduler / feature-extractor configs.
 fn svd_pipeline(dir: &std::path::Path) -> std::path::PathBuf {
-    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/svd");
+    let root = common::fixture("svd");
     let p = dir.join("svd_pipeline");
     std::fs::remove_dir_all(&p).ok();
     for c in [
@@ -196,7 +197,7 @@ fn svd_pipeline(dir: &std::path::Path) -> std::path::PathBuf {
 fn clip_vision_runs_from_its_folder_and_from_a_pipeline() {
     let dir = tmp("clip");
     let out = dir.join("out.safetensors");
-    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/svd");
+    let root = common::fixture("svd");
     let input = root.join("clip/io_f32.safetensors");
     let want = gsd::nets::Weights::from_file(&input).unwrap();
     let pipe = svd_pipeline(&dir);
@@ -229,7 +230,7 @@ fn clip_vision_runs_from_its_folder_and_from_a_pipeline() {
         "run",
         "clip-vision",
         "--weights",
-        fixture("dino").to_str().unwrap(),
+        nn_fixture("dino").to_str().unwrap(),
         "--input",
         input.to_str().unwrap(),
         "--output",
@@ -244,7 +245,7 @@ fn clip_vision_runs_from_its_folder_and_from_a_pipeline() {
 fn check_knows_pipeline_folders() {
     let dir = tmp("check_pipeline");
     let pipe = svd_pipeline(&dir);
-    let clip = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/svd/clip");
+    let clip = common::fixture("svd/clip");
     gsd(&[
         "nets",
         "check",
@@ -271,7 +272,7 @@ fn check_knows_pipeline_folders() {
     )
     .unwrap();
     let shapes = gsd::nets::Weights::shapes_only();
-    gsd::nets::ClipVisionModel::new(&nets_common::ctx(), &cfg, &shapes).unwrap();
+    gsd::nets::ClipVisionModel::new(&common::ctx(), &cfg, &shapes).unwrap();
     let e = gsd::nets::hub::check_keys(&shapes.requested(), &header, &f, "CLIP")
         .unwrap_err()
         .to_string();
@@ -294,7 +295,7 @@ fn check_compares_unet_and_vae_keys_with_their_headers() {
     let dir = tmp("check_svd_keys");
     let pipe = svd_pipeline(&dir);
     gsd(&["nets", "check", "--weights", pipe.to_str().unwrap()]).unwrap();
-    let ctx = nets_common::ctx();
+    let ctx = common::ctx();
     // a stray VAE tensor fails the check
     let f = pipe.join("vae/diffusion_pytorch_model.safetensors");
     let good = gsd::nets::Weights::from_file(&f).unwrap();

@@ -3,7 +3,7 @@
 mod common;
 
 use clap::Parser;
-use common::load_gsplat_case;
+use common::splat::load_gsplat_case;
 
 fn read_png_rgb(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
     let img = image::open(path).unwrap().to_rgb8();

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{max_abs_err, rel_err, to_f64};
+use common::{gpu, max_abs_diff, rel_err, to_f64};
 use gsd::gpu::Gpu;
 use gsd::render::raster::{new_stats, GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::reference::RefParams;
@@ -13,10 +13,6 @@ use gsd::render::{Camera, RenderSettings};
 use gsd::splat::Splats;
 use gsd::train::config::{DropConfig, DropSchedule};
 use gsd::train::regularise::{self, DropDraw, Regularisers};
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 /// What a forward and backward with an optional multiplier produce.
 struct Out {
@@ -58,7 +54,7 @@ fn render(
 
 /// A fixed linear loss on rgb, alpha and depth: (v_img [H*W*4], v_depth [H*W]).
 fn upstream(px: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
-    let mut rng = common::Rng::new(seed);
+    let mut rng = common::splat::Rng::new(seed);
     let img = (0..4 * px).map(|_| rng.range(-1.0, 1.0)).collect();
     let depth = (0..px).map(|_| 0.1 * rng.range(-1.0, 1.0)).collect();
     (img, depth)
@@ -100,9 +96,9 @@ fn multiplied_opacity_matches_reference_and_finite_differences() {
         .flat_map(|p| p[..3].to_vec())
         .collect();
     let alpha: Vec<f32> = out.img.chunks_exact(4).map(|p| p[3]).collect();
-    let e = max_abs_err(&to_f64(&rgb), &r.rgb)
-        .max(max_abs_err(&to_f64(&alpha), &r.alpha))
-        .max(max_abs_err(&to_f64(&out.depth), &r.depth) / 10.0);
+    let e = max_abs_diff(&to_f64(&rgb), &r.rgb)
+        .max(max_abs_diff(&to_f64(&alpha), &r.alpha))
+        .max(max_abs_diff(&to_f64(&out.depth), &r.depth) / 10.0);
     println!("forward vs f64 reference: max abs err {e:.2e}");
     assert!(e <= 1e-4, "forward mismatch {e}");
 
@@ -150,7 +146,7 @@ fn multiplied_opacity_matches_reference_and_finite_differences() {
 #[test]
 fn all_ones_multiplier_is_bit_identical_to_none() {
     let gpu = gpu();
-    let (splats, cam) = common::random_scene(21, 400, 100, 75);
+    let (splats, cam) = common::splat::random_scene(21, 400, 100, 75);
     let px = (cam.width * cam.height) as usize;
     let (v_img, v_depth) = upstream(px, 5);
     let ones = vec![1.0f32; splats.len()];
@@ -250,7 +246,7 @@ fn drop_schedules() {
 fn opacity_decay_matches_f64() {
     let gpu = gpu();
     let reg = Regularisers::new(&gpu);
-    let mut rng = common::Rng::new(3);
+    let mut rng = common::splat::Rng::new(3);
     let mut logits: Vec<f32> = (0..5000).map(|_| rng.range(-12.0, 12.0)).collect();
     logits.extend([-80.0, -30.0, -1e-3, 0.0, 1e-3, 30.0, 80.0]);
     for factor in [0.995f32, 0.5, 1.0] {

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{rel_err, to_f64 as f64s};
+use common::{gpu, rel_err, to_f64 as f64s};
 use gsd::gpu::Gpu;
 use gsd::loss::binocular::{
     binocular_loss_f64, read_binocular_loss, shifted_camera, BinocularLoss, BinocularOutput,
@@ -14,10 +14,6 @@ use gsd::render::raster::{GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
 use gsd::rng::Rng;
 use gsd::scene::synthetic;
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 struct Case {
     depth: Vec<f32>,

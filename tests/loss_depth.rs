@@ -1,15 +1,14 @@
 //! Depth correlation loss (paper Eq. 13-14) on the GPU against the CPU f64 reference and
 //! finite differences of it.
 
+mod common;
+
+use common::{gpu, rel_err};
 use gsd::gpu::Gpu;
 use gsd::loss::depth::{
     depth_loss_f64, read_depth_loss, DepthLoss, DepthLossConfig, DepthSpace, MonoDepth,
 };
 use gsd::rng::Rng;
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 struct Case {
     w: u32,
@@ -105,12 +104,6 @@ fn configs() -> Vec<DepthLossConfig> {
         }
     }
     v
-}
-
-fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum();
-    let den: f64 = b.iter().map(|y| y * y).sum();
-    (num / den.max(1e-300)).sqrt()
 }
 
 #[test]

@@ -1,13 +1,15 @@
 //! SSIM / PSNR against scikit-image fixtures, and the GPU L1+SSIM loss and gradient against the
 //! f64 CPU reference and finite differences.
 
+mod common;
+
 use gsd::gpu::Gpu;
 use gsd::loss::ssim::{l1_ssim_grad_f64, l1_ssim_loss_f64, ssim_3dgs};
 use gsd::loss::{psnr, read_loss, shader_sources, ssim_skimage, PhotometricLoss, DEFAULT_LAMBDA};
 use std::path::PathBuf;
 
 fn fixture_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/ssim")
+    common::fixture("ssim")
 }
 
 fn read_f32(name: &str) -> Vec<f32> {
@@ -241,7 +243,7 @@ fn check_finite_differences(
 
 #[test]
 fn gpu_loss_matches_cpu_and_finite_differences() {
-    let gpu = Gpu::new(None).expect("a wgpu adapter (lavapipe works)");
+    let gpu = common::gpu();
     check_gpu_against_cpu(&gpu, 37, 29, 1);
     check_gpu_against_cpu(&gpu, 50, 40, 2);
     // One tile and smaller than the window.
@@ -251,7 +253,7 @@ fn gpu_loss_matches_cpu_and_finite_differences() {
 /// More tiles than the reduction workgroup has threads (20×15 = 300 tiles).
 #[test]
 fn gpu_loss_value_many_tiles() {
-    let gpu = Gpu::new(None).expect("a wgpu adapter (lavapipe works)");
+    let gpu = common::gpu();
     let (w, h) = (320, 240);
     let (pred, target) = image_pair(w, h, 11);
     let ([loss, _, ssim], _) = gpu_loss(&gpu, &pred, &target, w as u32, h as u32);
@@ -264,7 +266,7 @@ fn gpu_loss_value_many_tiles() {
 
 #[test]
 fn gpu_loss_is_deterministic() {
-    let gpu = Gpu::new(None).expect("a wgpu adapter (lavapipe works)");
+    let gpu = common::gpu();
     let (pred, target) = image_pair(61, 45, 5);
     let (a, ga) = gpu_loss(&gpu, &pred, &target, 61, 45);
     let (b, gb) = gpu_loss(&gpu, &pred, &target, 61, 45);

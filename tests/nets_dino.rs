@@ -4,12 +4,13 @@
 //! gradient of Σ output·proj within 1e-3. Plus the loader's error reporting and the Hub
 //! cache lookup.
 
-mod nets_common;
+mod common;
 
+use common::nets::*;
+use common::{ctx, rel_err};
 use gsd::nets::layers::ViTOutput;
 use gsd::nets::{Dinov2Model, ModelDir, ViTModel, Weights};
 use gsd::nn::{Ctx, Tensor};
-use nets_common::*;
 
 const FWD: f64 = 1e-4;
 const BWD: f64 = 1e-3;
@@ -69,7 +70,7 @@ fn parity(
 #[test]
 fn dino_matches_pytorch() {
     let ctx = ctx();
-    let model = ViTModel::from_pretrained(&ctx, fixture("dino").to_str().unwrap()).unwrap();
+    let model = ViTModel::from_pretrained(&ctx, nn_fixture("dino").to_str().unwrap()).unwrap();
     for case in ["dino/io_32x32.safetensors", "dino/io_40x48.safetensors"] {
         parity(
             &ctx,
@@ -83,7 +84,7 @@ fn dino_matches_pytorch() {
 #[test]
 fn dinov2_matches_pytorch() {
     let ctx = ctx();
-    let model = Dinov2Model::from_pretrained(&ctx, fixture("dinov2").to_str().unwrap()).unwrap();
+    let model = Dinov2Model::from_pretrained(&ctx, nn_fixture("dinov2").to_str().unwrap()).unwrap();
     for case in ["dinov2/io_42x42.safetensors", "dinov2/io_56x70.safetensors"] {
         parity(
             &ctx,
@@ -97,7 +98,7 @@ fn dinov2_matches_pytorch() {
 #[test]
 fn vit_prefix_is_stripped() {
     let ctx = ctx();
-    let dir = ModelDir::resolve(fixture("dino").to_str().unwrap()).unwrap();
+    let dir = ModelDir::resolve(nn_fixture("dino").to_str().unwrap()).unwrap();
     let w = dir.weights().unwrap();
     let mut prefixed = Weights::new("prefixed");
     for (k, t) in &w.tensors {
@@ -116,7 +117,7 @@ fn vit_prefix_is_stripped() {
 #[test]
 fn bad_weights_list_every_problem() {
     let ctx = ctx();
-    let dir = ModelDir::resolve(fixture("dinov2").to_str().unwrap()).unwrap();
+    let dir = ModelDir::resolve(nn_fixture("dinov2").to_str().unwrap()).unwrap();
     let mut w = dir.weights().unwrap();
     w.tensors.remove("encoder.layer.1.mlp.fc2.bias");
     w.tensors.remove("layernorm.weight");
@@ -191,7 +192,7 @@ fn hub_cache_layout_resolves() {
 #[test]
 fn dino_with_f16_weights_stays_close() {
     let ctx = ctx();
-    let dir = ModelDir::resolve(fixture("dino").to_str().unwrap()).unwrap();
+    let dir = ModelDir::resolve(nn_fixture("dino").to_str().unwrap()).unwrap();
     let config =
         gsd::nets::hub::read_config(&dir.config_path(), gsd::nets::ViTConfig::from_json).unwrap();
     let model = ViTModel::new(&ctx, &config, &dir.weights().unwrap().with_f16(true)).unwrap();
@@ -225,7 +226,7 @@ fn dino_with_f16_weights_stays_close() {
 #[test]
 fn random_weights_build_any_config() {
     let ctx = ctx();
-    let dir = ModelDir::resolve(fixture("dino").to_str().unwrap()).unwrap();
+    let dir = ModelDir::resolve(nn_fixture("dino").to_str().unwrap()).unwrap();
     let config =
         gsd::nets::hub::read_config(&dir.config_path(), gsd::nets::ViTConfig::from_json).unwrap();
     let x = Io::load("dino/io_32x32.safetensors").upload(&ctx, "input");
@@ -251,7 +252,7 @@ fn random_weights_build_any_config() {
 #[test]
 fn shapes_only_build_requests_the_checkpoint_keys() {
     let ctx = ctx();
-    let dir = ModelDir::resolve(fixture("dino").to_str().unwrap()).unwrap();
+    let dir = ModelDir::resolve(nn_fixture("dino").to_str().unwrap()).unwrap();
     let cfg =
         gsd::nets::hub::read_config(&dir.config_path(), gsd::nets::ViTConfig::from_json).unwrap();
     let weights = Weights::shapes_only();

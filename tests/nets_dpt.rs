@@ -4,36 +4,25 @@
 //! Σ depth·proj within 1e-3. Plus non-square inputs (which HF cannot run: checked by
 //! transposition equivariance), the banded conv, and config errors.
 
-mod nets_common;
+mod common;
 
+use common::nets::*;
+use common::{ctx, rel_err};
 use gsd::nets::{DPTConfig, DptForDepthEstimation, ModelDir, Weights};
 use gsd::nn::{Ctx, Tensor};
-use nets_common::*;
 
 const FWD: f64 = 1e-4;
 const BWD: f64 = 1e-3;
 
-/// The fixture folder, failing with a clear message when it is not there.
+/// The fixture folder (committed: a missing file fails the test with its path).
 fn fixture_dir(name: &str) -> String {
-    let d = fixture(name);
-    assert!(
-        d.join("config.json").is_file() && d.join("model.safetensors").is_file(),
-        "fixture {} is missing (config.json + model.safetensors): tests/fixtures/nn is \
-         committed, restore it (git checkout tests/fixtures/nn) or regenerate it with \
-         scripts/make_nn_fixtures.py",
-        d.display()
-    );
-    d.to_str().unwrap().to_string()
+    for file in ["config.json", "model.safetensors"] {
+        nn_fixture(&format!("{name}/{file}"));
+    }
+    nn_fixture(name).to_str().unwrap().to_string()
 }
 
 fn io(case: &str) -> Io {
-    let p = fixture(case);
-    assert!(
-        p.is_file(),
-        "fixture {} is missing: tests/fixtures/nn is committed, restore it (git checkout \
-         tests/fixtures/nn) or regenerate it with scripts/make_nn_fixtures.py",
-        p.display()
-    );
     Io::load(case)
 }
 
@@ -206,7 +195,7 @@ fn square_input_equals_fixture_through_transposed_weights() {
 type Edit = Box<dyn Fn(&mut serde_json::Value)>;
 
 fn config_with(name: &str, edit: &dyn Fn(&mut serde_json::Value)) -> anyhow::Result<DPTConfig> {
-    let text = std::fs::read_to_string(fixture(&format!("{name}/config.json"))).unwrap();
+    let text = std::fs::read_to_string(nn_fixture(&format!("{name}/config.json"))).unwrap();
     let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
     edit(&mut v);
     DPTConfig::from_json(&v.to_string())

@@ -3,12 +3,13 @@
 //! folders with fp32, fp16 and sharded weights; f16 files staying f16 on the device; every
 //! missing piece an error naming its path.
 
-mod nets_common;
+mod common;
 
+use common::nets::*;
+use common::{ctx, rel_err};
 use gsd::nets::hub::{ModelDir, PipelineDir, WeightsFile};
 use gsd::nets::weights::{Loader, Weights};
 use gsd::nn::DType;
-use nets_common::*;
 use std::path::{Path, PathBuf};
 
 const INDEX: &str = r#"{"_class_name": "StableVideoDiffusionPipeline", "_diffusers_version": "0.24.0",

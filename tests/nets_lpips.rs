@@ -3,10 +3,11 @@
 //! ≤ 1e-3 (gradients). The fixture trunks are not stored: they are generated here with the
 //! splitmix64 recipe of tests/fixtures/nn/README.md, bounds from config.json.
 
-mod nets_common;
+mod common;
 
+use common::ctx;
+use common::nets::*;
 use gsd::nets::{Lpips, LpipsNet};
-use nets_common::*;
 
 const FWD: f64 = 1e-4;
 const BWD: f64 = 1e-3;

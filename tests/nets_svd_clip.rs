@@ -5,15 +5,15 @@
 //! against the pipeline's; the full-size key set against the published checkpoint's list.
 
 mod common;
-mod nets_common;
 
+use common::ctx;
+use common::nets::*;
 use gsd::nets::clip_vision::{
     svd_clip_pixels, ClipImageProcessorConfig, ClipVisionConfig, ClipVisionModel,
 };
 use gsd::nets::hub::ModelDir;
 use gsd::nets::weights::Weights;
 use gsd::nn::{Ctx, DType};
-use nets_common::*;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -21,7 +21,7 @@ const FWD: f64 = 1e-4;
 const BWD: f64 = 1e-3;
 
 fn dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/svd/clip")
+    common::fixture("svd/clip")
 }
 
 fn io(name: &str) -> Io {
@@ -146,11 +146,13 @@ fn bad_inputs_and_configs_are_errors() {
 /// the published checkpoint (image_encoder_params.json), with their shapes.
 #[test]
 fn full_size_key_set_is_the_published_one() {
-    let Some(r) = common::reference_dir() else {
+    let svd = common::reference_root().join("svd");
+    let files = ["configs_img2vid_xt.json", "image_encoder_params.json"].map(|f| svd.join(f));
+    if !common::present(&[&files[0], &files[1]]) {
         return;
-    };
+    }
     let read = |f: &str| -> serde_json::Value {
-        serde_json::from_str(&std::fs::read_to_string(r.join("svd").join(f)).unwrap()).unwrap()
+        serde_json::from_str(&std::fs::read_to_string(svd.join(f)).unwrap()).unwrap()
     };
     let cfg = read("configs_img2vid_xt.json")["image_encoder/config.json"].to_string();
     let cfg = ClipVisionConfig::from_json(&cfg).unwrap();

@@ -4,8 +4,10 @@
 //! ≤ 1e-3, with f32 weights and with f16-stored ones; and the full-size published config
 //! requesting exactly the checkpoint's 1428 keys and shapes.
 
-mod nets_common;
+mod common;
 
+use common::nets::*;
+use common::{ctx, rel_err};
 use gsd::nets::svd_blocks::ImageOnly;
 use gsd::nets::svd_unet::{
     GegluFeedForward, TransformerSpatioTemporal, UNetSpatioTemporalConditionModel,
@@ -13,16 +15,13 @@ use gsd::nets::svd_unet::{
 };
 use gsd::nets::weights::{Loader, Weights};
 use gsd::nn::Ctx;
-use nets_common::*;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 const FWD: f64 = 1e-4;
 
 fn unet_fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/svd/unet")
-        .join(name)
+    common::fixture("svd/unet").join(name)
 }
 
 fn io(case: &str) -> Io {
@@ -146,20 +145,15 @@ fn unet_matches_diffusers_f16_weights() {
     parity(&ctx, &model, "f16_b2f3_12x16");
 }
 
-fn reference_dir() -> Option<PathBuf> {
-    let dir = std::env::var_os("GSD_REFERENCE")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/reference"));
-    let svd = dir.join("svd");
-    svd.join("unet_params.json").is_file().then_some(svd)
-}
-
 #[test]
 fn full_size_config_requests_the_checkpoint_keys() {
-    let Some(svd) = reference_dir() else {
-        eprintln!("skipped: no svd/unet_params.json under GSD_REFERENCE (../shared/reference)");
+    let svd = common::reference_root().join("svd");
+    if !common::present(&[
+        &svd.join("unet_params.json"),
+        &svd.join("configs_img2vid_xt.json"),
+    ]) {
         return;
-    };
+    }
     let configs: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(svd.join("configs_img2vid_xt.json")).unwrap(),
     )

@@ -4,8 +4,10 @@
 //! ≤ 1e-3 relative error, with f32 weights and with f16-stored ones; and the full-size key set
 //! of the published config against ../shared/reference/svd/vae_params.json.
 
-mod nets_common;
+mod common;
 
+use common::nets::*;
+use common::{ctx, rel_err};
 use gsd::nets::svd_blocks::{
     AlphaBlender, ImageOnly, MergeStrategy, SpatioTemporalArgs, SpatioTemporalResBlock,
 };
@@ -15,7 +17,6 @@ use gsd::nets::svd_vae::{
 };
 use gsd::nets::weights::{Loader, Weights};
 use gsd::nn::{Ctx, Tensor};
-use nets_common::*;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -23,7 +24,7 @@ const FWD: f64 = 1e-4;
 const BWD: f64 = 1e-3;
 
 fn dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/svd/vae")
+    common::fixture("svd/vae")
 }
 
 fn io(name: &str) -> Io {
@@ -348,20 +349,14 @@ fn bad_vae_configs_are_refused() {
     }
 }
 
+/// `svd/` of the shared reference folder, if it has the VAE's key set and the configs.
 fn reference_dir() -> Option<PathBuf> {
-    let root = std::env::var_os("GSD_REFERENCE")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/reference"));
-    let d = root.join("svd");
-    if d.join("vae_params.json").is_file() && d.join("configs_img2vid_xt.json").is_file() {
-        Some(d)
-    } else {
-        eprintln!(
-            "skipped: no SVD reference at {} (set GSD_REFERENCE)",
-            d.display()
-        );
-        None
-    }
+    let d = common::reference_root().join("svd");
+    common::present(&[
+        &d.join("vae_params.json"),
+        &d.join("configs_img2vid_xt.json"),
+    ])
+    .then_some(d)
 }
 
 #[test]

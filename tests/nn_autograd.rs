@@ -3,10 +3,11 @@
 //! tensors, VJPs, no-grad mode, graph consumption, release of saved activations, and
 //! checkpointing (same gradients, fewer live buffers).
 
-mod nn_common;
+mod common;
 
+use common::nn::*;
+use common::{ctx, max_rel_err};
 use gsd::nn::{Ctx, Tensor};
-use nn_common::*;
 
 const TOL: f64 = 1e-5;
 
@@ -62,7 +63,7 @@ fn mlp_gradients_wrt_input_and_weights_match_finite_differences() {
     let names = ["x", "w1", "b1", "ln_w", "ln_b", "w2", "b2"];
     for (i, x) in ps.iter().enumerate() {
         let g = ctx.to_vec(grads.get(x).unwrap());
-        let e = rel_err(&g, &fd[i]);
+        let e = max_rel_err(&g, &fd[i]);
         eprintln!("mlp d{}: rel err {e:.2e}", names[i]);
         assert!(e <= TOL, "d{}: rel err {e:.2e}", names[i]);
     }
@@ -196,7 +197,7 @@ fn checkpoint_gives_the_same_gradients_with_fewer_live_buffers() {
         let a = ctx.to_vec(g_plain.get(t).unwrap());
         let b = ctx.to_vec(g_ck.get(t).unwrap());
         let b64: Vec<f64> = b.iter().map(|&v| v as f64).collect();
-        let e = rel_err(&a, &b64);
+        let e = max_rel_err(&a, &b64);
         assert!(e < 1e-6, "checkpointed d{name} differs: {e:.2e}");
     }
 }

@@ -4,7 +4,6 @@
 //! gradients as the same image gradient uploaded from the host.
 
 mod common;
-mod nn_common;
 
 use gsd::render::raster::{new_stats, GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
@@ -19,7 +18,7 @@ fn pattern(n: usize, seed: u32) -> Vec<f32> {
 
 #[test]
 fn region_copy_and_add_match_the_host() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let data = pattern(1000, 7);
     let buf = gpu.buffer_from("region", &data);
@@ -44,7 +43,7 @@ fn region_copy_and_add_match_the_host() {
 
 #[test]
 fn regions_beyond_one_binding() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     // a frame stack larger than a storage binding (128 MiB on lavapipe): frames are regions
     let limit = gpu.info.max_storage_binding.min(1 << 28);
@@ -69,7 +68,7 @@ fn regions_beyond_one_binding() {
 
 #[test]
 fn rgb_from_rgba_is_the_channel_permutation() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let (h, w) = (5, 6);
     let v = pattern(h * w * 4, 1);
     let rgba = ctx.from_slice(&v, &[h, w, 4]).unwrap();
@@ -89,10 +88,10 @@ fn rgb_from_rgba_is_the_channel_permutation() {
 /// deterministic).
 #[test]
 fn network_gradient_reaches_the_gaussians() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let (w, h) = (40u32, 32u32);
-    let (splats, cam) = common::random_scene(11, 60, w, h);
+    let (splats, cam) = common::splat::random_scene(11, 60, w, h);
     let r = Rasterizer::new(gpu);
     let gs = GpuSplats::upload(gpu, &splats).unwrap();
     let s = RenderSettings::default();

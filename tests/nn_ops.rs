@@ -4,10 +4,11 @@
 //! ~1e-9, within 1e-5. Shapes are deliberately odd: not multiples of the GEMM tile or of 4,
 //! batch 1 and > 1, size-1 broadcast axes.
 
-mod nn_common;
+mod common;
 
+use common::nn::*;
+use common::{ctx, gpu, max_rel_err};
 use gsd::nn::{Conv2d, Ctx, CtxOptions, DType, GemmTile, Tensor, UnaryOp};
-use nn_common::*;
 
 const FWD: f64 = 1e-5;
 const BWD: f64 = 1e-5;
@@ -219,13 +220,13 @@ fn f16_weights(ctx: &Ctx, expect: DType) {
         let bt = upload(ctx, &b);
         let y = ctx.linear(&xt, &wt, Some(&bt)).unwrap();
         let want = linear_ref(&[x.clone(), w.clone(), b.clone()]);
-        let e = rel_err(&ctx.to_vec(&y), &want.data);
+        let e = max_rel_err(&ctx.to_vec(&y), &want.data);
         assert!(e < FWD, "f16 linear {rows}x{n_in}x{n_out}: rel err {e:.2e}");
         // x·W with the f16 weight as the untransposed right-hand side (dx of linear)
         let g = T::new(&want.shape, rand(want.data.len(), 4, -1.0, 1.0));
         let grads = ctx.backward_with(&[(&y, &upload(ctx, &g))]).unwrap();
         let dx = matmul(&g, &w, false, false);
-        let e = rel_err(&ctx.to_vec(grads.get(&xt).unwrap()), &dx.data);
+        let e = max_rel_err(&ctx.to_vec(grads.get(&xt).unwrap()), &dx.data);
         assert!(e < FWD, "f16 linear backward: rel err {e:.2e}");
     }
 }

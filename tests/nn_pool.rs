@@ -2,9 +2,10 @@
 //! VJP against central differences; overlapping (3×3 s2, AlexNet), tiling (2×2 s2, VGG) and
 //! padded windows, odd sizes, batch > 1.
 
-mod nn_common;
+mod common;
 
-use nn_common::*;
+use common::ctx;
+use common::nn::*;
 
 fn max_pool_ref(x: &T, k: (usize, usize), s: (usize, usize), p: (usize, usize)) -> T {
     let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);

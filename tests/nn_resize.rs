@@ -4,19 +4,14 @@
 //! SVD applies before CLIP). Both are linear maps run as matmuls, so their gradient is the
 //! transposed map: checked against finite differences of the forward.
 
-mod nn_common;
+mod common;
 
+use common::{ctx, fixture, max_abs_diff};
 use gsd::nets::Weights;
 use gsd::nn::{AaFilter, Ctx, Tensor};
-use nn_common::ctx;
-use std::path::Path;
 
-fn fixture() -> Weights {
-    let p =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/nn/resize/resize.safetensors");
-    Weights::from_file(&p).unwrap_or_else(|e| {
-        panic!("{e:#}: the committed resize fixture is missing (scripts/make_resize_fixtures.py)")
-    })
+fn resize_fixture() -> Weights {
+    Weights::from_file(&fixture("nn/resize/resize.safetensors")).unwrap()
 }
 
 fn upload(ctx: &Ctx, w: &Weights, name: &str) -> Tensor {
@@ -29,15 +24,7 @@ fn upload(ctx: &Ctx, w: &Weights, name: &str) -> Tensor {
 /// Inputs are in [-1, 1]; torch computes the sample positions and weights in f32 (positions
 /// off by ~3e-6 px at 50 px, times image slopes up to ~2 per pixel), we in f64: agreement to
 /// 1e-5 absolute is float rounding, a wrong tap or weight shows as ≥ 1e-2.
-const TOL: f32 = 1e-5;
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
+const TOL: f64 = 1e-5;
 
 fn sizes(w: &Weights, prefix: &str) -> Vec<(String, usize, usize)> {
     let v: Vec<_> = w
@@ -53,7 +40,7 @@ fn sizes(w: &Weights, prefix: &str) -> Vec<(String, usize, usize)> {
 #[test]
 fn antialias_resizes_match_pytorch() {
     let ctx = ctx();
-    let w = fixture();
+    let w = resize_fixture();
     let x = upload(&ctx, &w, "input");
     for (prefix, filter) in [
         ("aa_bilinear_", AaFilter::Bilinear),
@@ -62,7 +49,7 @@ fn antialias_resizes_match_pytorch() {
         for (key, h, wd) in sizes(&w, prefix) {
             let y = ctx.resize_antialias(&x, h, wd, filter).unwrap();
             assert_eq!(y.shape(), [1, 3, h, wd]);
-            let e = max_abs(&ctx.to_vec(&y), &w.get(&key).unwrap().data);
+            let e = max_abs_diff(&ctx.to_vec(&y), &w.get(&key).unwrap().data);
             eprintln!("{key}: max |ours − torch| {e:.2e}");
             assert!(e <= TOL, "{key}: {e:.2e}");
         }
@@ -72,11 +59,11 @@ fn antialias_resizes_match_pytorch() {
 #[test]
 fn svd_resize_matches_diffusers() {
     let ctx = ctx();
-    let w = fixture();
+    let w = resize_fixture();
     let x = upload(&ctx, &w, "input");
     for (key, h, wd) in sizes(&w, "svd_") {
         let y = ctx.resize_svd(&x, h, wd).unwrap();
-        let e = max_abs(&ctx.to_vec(&y), &w.get(&key).unwrap().data);
+        let e = max_abs_diff(&ctx.to_vec(&y), &w.get(&key).unwrap().data);
         eprintln!("{key}: max |ours − diffusers| {e:.2e}");
         assert!(e <= TOL, "{key}: {e:.2e}");
     }

@@ -1,7 +1,7 @@
 //! Loading f32 / f16 / bf16 safetensors into nn tensors (f16 storage where asked and
 //! supported, exact widening otherwise).
 
-mod nn_common;
+mod common;
 
 use gsd::nn::DType;
 use safetensors::tensor::TensorView;
@@ -9,7 +9,7 @@ use safetensors::Dtype;
 
 #[test]
 fn loads_f32_f16_and_bf16() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let vals = [0.5f32, -1.25, 3.0, 1024.0, -0.0078125, 7.5];
     let f32_bytes: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
     let f16_bytes: Vec<u8> = vals

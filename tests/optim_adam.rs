@@ -1,14 +1,13 @@
 //! GPU Adam against a CPU f64 torch.optim.Adam, the exponential LR schedule, checkpoints.
 
+mod common;
+
+use common::gpu;
 use gsd::gpu::Gpu;
 use gsd::render::raster::{GpuGrads, GpuSplats};
 use gsd::rng::Rng;
 use gsd::splat::{sh_coeffs, Splats};
 use gsd::train::adam::{exp_lr, Adam, LearningRates};
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 fn normals(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
     (0..n).map(|_| scale * rng.normal()).collect()
@@ -219,7 +218,7 @@ fn adam_chunked_dispatch_gives_same_bits() {
     };
     let whole = run(&gpu());
     // 64 KiB bindings: the SH group (96K values) runs in several chunks.
-    let mut small = gpu();
+    let mut small = common::own_gpu();
     small.info.max_storage_binding = 1 << 16;
     assert!(run(&small) == whole);
 }

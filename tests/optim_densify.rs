@@ -1,16 +1,15 @@
 //! GPU densification (3DGS clone/split/prune, reset_opacity) on a handmade set with known
 //! outcomes, against a CPU reference of the decision rule on a random set, and for determinism.
 
+mod common;
+
+use common::gpu;
 use gsd::gpu::Gpu;
 use gsd::render::raster::GpuSplats;
 use gsd::rng::Rng;
 use gsd::splat::densify::{densify_and_prune, reset_opacity, DensifyConfig, DensifyReport};
 use gsd::splat::{sh_coeffs, Splats};
 use gsd::train::adam::{Adam, AdamState};
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 /// One Gaussian of a handmade set: scales (not logs), opacity logit, and its stats.
 struct G {
@@ -419,7 +418,7 @@ fn densify_is_deterministic() {
     assert!(bits(&a) == bits(&b), "two runs differ");
     // Gathers chunked to fit a small binding limit give the same bits (the random stream is
     // keyed by the global parent index).
-    let mut small = Gpu::new(None).unwrap();
+    let mut small = common::own_gpu();
     small.info.max_storage_binding = 1 << 16;
     let d = run(&small, &s, &m, &v, &stats, &cfg, 3);
     assert_eq!(a.report, d.report);

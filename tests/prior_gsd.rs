@@ -3,7 +3,7 @@
 //! nonlinear stand-in noise predictor evaluated identically on both sides; plus the algebra
 //! the GSD step relies on.
 
-mod nn_common;
+mod common;
 
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::ddim::{ddim_step, inversion_levels, invert, x0_estimate, Levels};
@@ -46,14 +46,6 @@ fn step_f64(x: &[f64], e: &[f64], at: f64, an: f64) -> Vec<f64> {
         .collect()
 }
 
-fn max_rel(a: &[f32], b: &[f64]) -> f64 {
-    let m = b.iter().fold(0f64, |m, v| m.max(v.abs()));
-    a.iter()
-        .zip(b)
-        .fold(0f64, |e, (&x, &y)| e.max((x as f64 - y).abs()))
-        / m
-}
-
 #[test]
 fn levels_are_even_and_end_at_t() {
     assert_eq!(
@@ -68,11 +60,11 @@ fn levels_are_even_and_end_at_t() {
 
 #[test]
 fn inversion_matches_float64() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let ab = alphas_cumprod();
     let ab32: Vec<f32> = ab.iter().map(|&v| v as f32).collect();
-    let z: Vec<f64> = nn_common::rand(2 * 4 * 5 * 6, 3, -1.5, 1.5);
-    let noise: Vec<f64> = nn_common::rand(z.len(), 4, -2.0, 2.0);
+    let z: Vec<f64> = common::nn::rand(2 * 4 * 5 * 6, 3, -1.5, 1.5);
+    let noise: Vec<f64> = common::nn::rand(z.len(), 4, -2.0, 2.0);
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let shape = [2, 4, 5, 6];
     let z0 = ctx.from_slice(&f32s(&z), &shape).unwrap();
@@ -112,9 +104,9 @@ fn inversion_matches_float64() {
         let e_prev = eps_f64(&x, t_prev);
         let x_t = step_f64(&x, &e_prev, ab(t_prev), ab(t));
         let (ex, ee, et) = (
-            max_rel(&ctx.to_vec(&inv.x_prev), &x),
-            max_rel(&ctx.to_vec(&inv.eps_prev), &e_prev),
-            max_rel(&ctx.to_vec(&inv.x_t), &x_t),
+            common::max_rel_err(&ctx.to_vec(&inv.x_prev), &x),
+            common::max_rel_err(&ctx.to_vec(&inv.eps_prev), &e_prev),
+            common::max_rel_err(&ctx.to_vec(&inv.x_t), &x_t),
         );
         eprintln!("t−τ {t_prev}, t {t}, K {steps}: x_prev {ex:.1e}, eps {ee:.1e}, x_t {et:.1e}");
         assert!(ex < 1e-5 && ee < 1e-5 && et < 1e-5);
@@ -123,9 +115,9 @@ fn inversion_matches_float64() {
 
 #[test]
 fn step_and_estimate_are_consistent() {
-    let ctx = nn_common::ctx();
-    let x = nn_common::rand(60, 8, -2.0, 2.0);
-    let e = nn_common::rand(60, 9, -2.0, 2.0);
+    let ctx = common::ctx();
+    let x = common::nn::rand(60, 8, -2.0, 2.0);
+    let e = common::nn::rand(60, 9, -2.0, 2.0);
     let f = |v: &[f64]| {
         ctx.from_slice(&v.iter().map(|&a| a as f32).collect::<Vec<_>>(), &[60])
             .unwrap()
@@ -134,15 +126,15 @@ fn step_and_estimate_are_consistent() {
     let (a1, a2) = (0.7, 0.2);
     // a step to the same level is the identity; stepping up then down with the same ε̂ returns
     let same = ctx.to_vec(&ddim_step(&ctx, &xt, &et, a1, a1).unwrap());
-    assert!(max_rel(&same, &x) < 1e-6);
+    assert!(common::max_rel_err(&same, &x) < 1e-6);
     let up = ddim_step(&ctx, &xt, &et, a1, a2).unwrap();
     let back = ctx.to_vec(&ddim_step(&ctx, &up, &et, a2, a1).unwrap());
-    assert!(max_rel(&back, &x) < 1e-5);
+    assert!(common::max_rel_err(&back, &x) < 1e-5);
     // x̂₀ is the same from either level (the DDIM path keeps x̂₀ fixed for a fixed ε̂)
     let x0a = ctx.to_vec(&x0_estimate(&ctx, &xt, &et, a1).unwrap());
     let x0b = ctx.to_vec(&x0_estimate(&ctx, &up, &et, a2).unwrap());
     let x0a64: Vec<f64> = x0a.iter().map(|&v| v as f64).collect();
-    assert!(max_rel(&x0b, &x0a64) < 1e-5);
+    assert!(common::max_rel_err(&x0b, &x0a64) < 1e-5);
 }
 
 /// The float64 inversion path of [`invert`]: (x_{t−τ}, x_t, ε̂_{t−τ}).
@@ -166,12 +158,12 @@ fn invert_f64(
 
 #[test]
 fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let ab32: Vec<f32> = alphas_cumprod().iter().map(|&v| v as f32).collect();
     let ab = |i: usize| ab32[i] as f64;
-    let z: Vec<f64> = nn_common::rand(3 * 4 * 6, 11, -1.2, 1.2);
-    let noise: Vec<f64> = nn_common::rand(z.len(), 12, -2.0, 2.0);
-    let w: Vec<f64> = nn_common::rand(z.len(), 13, -1.0, 1.0);
+    let z: Vec<f64> = common::nn::rand(3 * 4 * 6, 11, -1.2, 1.2);
+    let noise: Vec<f64> = common::nn::rand(z.len(), 12, -2.0, 2.0);
+    let w: Vec<f64> = common::nn::rand(z.len(), 13, -1.0, 1.0);
     let shape = [3, 4, 6];
     let up = |v: &[f64]| {
         ctx.from_slice(&v.iter().map(|&x| x as f32).collect::<Vec<_>>(), &shape)
@@ -218,7 +210,7 @@ fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
     );
     let e_t = eps_f64(&x_t, t);
     let want: Vec<f64> = (0..z.len()).map(|i| scale * (e_t[i] - e_prev[i])).collect();
-    let err = max_rel(&ctx.to_vec(&u.grad_z0), &want);
+    let err = common::max_rel_err(&ctx.to_vec(&u.grad_z0), &want);
     eprintln!("Eq. 6 update: rel err {err:.1e}");
     assert!(err < 1e-5, "{err}");
     assert_eq!(
@@ -258,7 +250,7 @@ fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
     let (f_t, en_t) = guided(&x_t, t);
     let (f_p, en_p) = guided(&x_prev, t - s.tau);
     let want: Vec<f64> = (0..z.len()).map(|i| scale * (f_t[i] - f_p[i])).collect();
-    let err = max_rel(&ctx.to_vec(&u.grad_z0), &want);
+    let err = common::max_rel_err(&ctx.to_vec(&u.grad_z0), &want);
     eprintln!("Eq. 7 update: rel err {err:.1e}");
     assert!(err < 1e-5, "{err}");
     assert!(

@@ -2,7 +2,7 @@
 //! against finite differences, and ∇_{x_t} of an energy on x̂₀ along both paths (decoder
 //! only; through the noise predictor) against analytic and finite-difference gradients.
 
-mod nn_common;
+mod common;
 
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::guidance::{
@@ -29,14 +29,6 @@ fn pcc_distance_f64(d: &[f64], m: &[f64], mask: &[f64]) -> f64 {
     1.0 - c / (vd * vm).sqrt()
 }
 
-fn max_rel(a: &[f32], b: &[f64]) -> f64 {
-    let m = b.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
-    a.iter()
-        .zip(b)
-        .fold(0f64, |e, (&x, &y)| e.max((x as f64 - y).abs()))
-        / m
-}
-
 /// Central differences of a float64 function.
 fn fd(f: &dyn Fn(&[f64]) -> f64, x: &[f64], h: f64) -> Vec<f64> {
     (0..x.len())
@@ -51,12 +43,12 @@ fn fd(f: &dyn Fn(&[f64]) -> f64, x: &[f64], h: f64) -> Vec<f64> {
 
 #[test]
 fn pearson_distance_matches_float64_and_differences() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let n = 7 * 9;
-    let d = nn_common::rand(n, 1, 0.5, 3.0);
+    let d = common::nn::rand(n, 1, 0.5, 3.0);
     let m: Vec<f64> = d
         .iter()
-        .zip(nn_common::rand(n, 2, -1.0, 1.0))
+        .zip(common::nn::rand(n, 2, -1.0, 1.0))
         .map(|(a, e)| 2.0 - 0.7 * a + 0.4 * e)
         .collect();
     let mask: Vec<f64> = (0..n).map(|i| if i % 5 == 3 { 0.0 } else { 1.0 }).collect();
@@ -69,7 +61,7 @@ fn pearson_distance_matches_float64_and_differences() {
     assert!((got - want).abs() < 1e-5, "{got} vs {want}");
     let g = ctx.to_vec(ctx.backward(&l).unwrap().get(&dt).unwrap());
     let num = fd(&|x| pcc_distance_f64(x, &m, &mask), &d, 1e-5);
-    let e = max_rel(&g, &num);
+    let e = common::max_rel_err(&g, &num);
     eprintln!("∂(1 − PCC)/∂d vs finite differences: {e:.1e}");
     assert!(e < 2e-3, "{e}");
     for (i, &k) in mask.iter().enumerate() {
@@ -85,9 +77,9 @@ fn pearson_distance_matches_float64_and_differences() {
 
 #[test]
 fn l1_distance_matches_float64() {
-    let ctx = nn_common::ctx();
-    let a = nn_common::rand(40, 3, -1.0, 1.0);
-    let b = nn_common::rand(40, 4, -1.0, 1.0);
+    let ctx = common::ctx();
+    let a = common::nn::rand(40, 3, -1.0, 1.0);
+    let b = common::nn::rand(40, 4, -1.0, 1.0);
     let at = up(&ctx, &a, &[5, 8]).with_grad();
     let l = l1_distance(&ctx, &at, &up(&ctx, &b, &[5, 8])).unwrap();
     let want = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>() / 40.0;
@@ -100,10 +92,10 @@ fn l1_distance_matches_float64() {
 
 #[test]
 fn guidance_gradient_along_both_paths() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let n = 24;
-    let x = nn_common::rand(n, 5, -1.5, 1.5);
-    let w = nn_common::rand(n, 6, -1.0, 1.0);
+    let x = common::nn::rand(n, 5, -1.5, 1.5);
+    let w = common::nn::rand(n, 6, -1.0, 1.0);
     let ab: f64 = 0.6;
     let c = 0.8;
     let xt = up(&ctx, &x, &[2, 3, 4]);
@@ -128,7 +120,7 @@ fn guidance_gradient_along_both_paths() {
         )
         .unwrap();
         let eps0 = eps_of(&x);
-        assert!(max_rel(&ctx.to_vec(&eps), &eps0) < 1e-6);
+        assert!(common::max_rel_err(&ctx.to_vec(&eps), &eps0) < 1e-6);
         let want_value = energy_f64(&x0_f64(&x, &eps0));
         assert!((value as f64 - want_value).abs() < 1e-4 * want_value.abs().max(1.0));
         let want = match path {
@@ -140,7 +132,7 @@ fn guidance_gradient_along_both_paths() {
                 .collect::<Vec<f64>>(),
             GuidancePath::Unet => fd(&|x| energy_f64(&x0_f64(x, &eps_of(x))), &x, 1e-5),
         };
-        let e = max_rel(&ctx.to_vec(&g), &want);
+        let e = common::max_rel_err(&ctx.to_vec(&g), &want);
         eprintln!("{path:?}: ∇_x_t rel err {e:.1e}");
         assert!(e < 1e-4, "{path:?}: {e}");
     }
@@ -148,14 +140,14 @@ fn guidance_gradient_along_both_paths() {
 
 #[test]
 fn guided_prediction_is_eq8() {
-    let ctx = nn_common::ctx();
-    let e = nn_common::rand(10, 7, -1.0, 1.0);
-    let g = nn_common::rand(10, 8, -1.0, 1.0);
+    let ctx = common::ctx();
+    let e = common::nn::rand(10, 7, -1.0, 1.0);
+    let g = common::nn::rand(10, 8, -1.0, 1.0);
     let ab = 0.3f64;
     let lambda = guidance_weight(ab, 0.5);
     assert!((gamma(ab) - (0.3f64 / 0.7).sqrt()).abs() < 1e-12);
     assert!((lambda - 0.5 * gamma(ab)).abs() < 1e-12);
     let f = guided_eps(&ctx, &up(&ctx, &e, &[10]), &up(&ctx, &g, &[10]), lambda).unwrap();
     let want: Vec<f64> = e.iter().zip(&g).map(|(e, g)| e - lambda * g).collect();
-    assert!(max_rel(&ctx.to_vec(&f), &want) < 1e-6);
+    assert!(common::max_rel_err(&ctx.to_vec(&f), &want) < 1e-6);
 }

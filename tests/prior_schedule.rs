@@ -5,20 +5,20 @@
 //! VP-view ε̂ of a v-prediction and (x − D(x))/σ.
 
 mod common;
-mod nets_common;
 
+use common::nets::*;
+use common::{ctx, max_rel_err, rel_err};
 use gsd::nets::weights::Weights;
 use gsd::prior::schedule::{
     alpha_bar_of_sigma, denoised, sigma_of_alpha_bar, vp_eps, vp_x0, EulerDiscrete, Precond,
     SchedulerConfig,
 };
-use nets_common::*;
 use std::path::PathBuf;
 
 const TOL: f64 = 1e-6;
 
 fn dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/svd/schedule")
+    common::fixture("svd/schedule")
 }
 
 fn fixture() -> Weights {
@@ -34,7 +34,7 @@ fn want<'a>(w: &'a Weights, k: &str) -> &'a [f32] {
 fn check(what: &str, got: &[f32], want: &[f32], tol: f64) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     let e = rel_err(got, want);
-    let m = max_rel(got, want);
+    let m = max_rel_err(got, want);
     eprintln!("{what}: rel err {e:.2e}, max abs err / absmax {m:.2e}");
     assert!(e <= tol, "{what}: rel err {e:.2e} > {tol:.0e}");
 }
@@ -48,11 +48,9 @@ fn published_config_parses_to_the_svd_defaults() {
     let c = SchedulerConfig::from_file(&dir().join("scheduler_config.json")).unwrap();
     assert_eq!(c, SchedulerConfig::svd());
     // and the reference folder's copy, when present, is the same file
-    if let Some(r) = common::reference_dir() {
-        let all: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(r.join("svd/configs_img2vid_xt.json")).unwrap(),
-        )
-        .unwrap();
+    if let Some(r) = common::reference("svd/configs_img2vid_xt.json") {
+        let all: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(r).unwrap()).unwrap();
         let text = all["scheduler/scheduler_config.json"].to_string();
         assert_eq!(SchedulerConfig::from_json(&text).unwrap(), c);
     }

@@ -4,20 +4,19 @@
 //! CLIP conditioning with its CFG zeros, frame latents, noise augmentation, added_time_ids,
 //! the guidance ramp and combine, initial latents and the UNet input at the first step.
 
-mod nets_common;
+mod common;
 
+use common::ctx;
+use common::nets::*;
 use gsd::nets::clip_vision::{ClipImageProcessorConfig, ClipVisionModel};
 use gsd::nets::weights::Weights;
 use gsd::nn::Tensor;
 use gsd::prior::schedule::EulerDiscrete;
 use gsd::prior::svd_condition::{clip_embeds_of_tensor, initial_latents, SvdConditioning};
-use nets_common::*;
 use std::path::PathBuf;
 
 fn svd(p: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/svd")
-        .join(p)
+    common::fixture(&format!("svd/{p}"))
 }
 
 fn fixture() -> Io {

@@ -1,6 +1,8 @@
 //! Virtual camera trajectories (paper §3.4): end points, constant steps, extrapolation, and a
 //! path between two real fern train views.
 
+mod common;
+
 use gsd::prior::{pick_pair, trajectory};
 use gsd::render::Camera;
 use gsd::rng::Rng;
@@ -170,16 +172,8 @@ fn pick_pair_is_distinct_seeded_and_covers_all_pairs() {
 }
 
 fn fern_dir() -> Option<PathBuf> {
-    let root = std::env::var_os("GSD_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
-    let d = root.join("llff/fern");
-    if d.join("poses_bounds.npy").exists() {
-        Some(d)
-    } else {
-        println!("skipping: {} not found (set GSD_DATA)", d.display());
-        None
-    }
+    let p = common::data("llff/fern/poses_bounds.npy")?;
+    Some(p.parent().unwrap().to_path_buf())
 }
 
 #[test]
@@ -207,7 +201,7 @@ fn fern_path_between_train_views_renders() {
     )
     .unwrap();
     let splats = init_splats(&pts.positions, &pts.colors, 0);
-    let gpu = gsd::gpu::Gpu::new(None).expect("a wgpu adapter");
+    let gpu = common::gpu();
     let gs = GpuSplats::upload(&gpu, &splats).unwrap();
     let r = Rasterizer::new(&gpu);
     for (i, c) in path.iter().enumerate().step_by(3) {

@@ -1,5 +1,8 @@
 //! Depth warping (paper Eq. 12) and monocular depth alignment.
 
+mod common;
+
+use common::gpu;
 use gsd::gpu::Gpu;
 use gsd::prior::warp::{align_scale_shift, warp_depth_cpu, DepthWarp};
 use gsd::render::raster::{GpuSplats, Rasterizer};
@@ -7,10 +10,6 @@ use gsd::render::Camera;
 use gsd::rng::Rng;
 use gsd::splat::demo::demo_camera;
 use gsd::splat::Splats;
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 const SH_C0: f32 = 0.282_094_8;
 

@@ -3,16 +3,13 @@
 
 mod common;
 
-use common::{load_gsplat_case, max_abs_err, random_scene, rel_err, to_f64};
+use common::splat::{load_gsplat_case, random_scene};
+use common::{gpu, max_abs_diff, rel_err, to_f64};
 use gsd::gpu::Gpu;
 use gsd::render::raster::{new_stats, Frame, GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::reference::{fd_gradients, render_f64, RefParams};
 use gsd::render::{Camera, RenderSettings};
 use gsd::splat::Splats;
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 struct Run {
     img: Vec<f32>,
@@ -76,7 +73,7 @@ fn matches_gsplat_fixtures() {
             &s,
             Some((&case.v_out_img, &zero_depth)),
         );
-        let e = max_abs_err(&to_f64(&out.img), &to_f64(&case.out_img));
+        let e = max_abs_diff(&to_f64(&out.img), &to_f64(&case.out_img));
         println!("{name}: image max abs err {e:.2e}");
         assert!(e <= 1e-4, "{name}: image error {e}");
         let (g, proj2d) = out.grads.unwrap();
@@ -128,10 +125,10 @@ fn forward_matches_f64_reference_on_awkward_scenes() {
         let r = render_f64(&splats, &cam, &s);
         let rgb = column(&out.img, 4, 0..3);
         let alpha = column(&out.img, 4, 3..4);
-        let e_rgb = max_abs_err(&to_f64(&rgb), &r.rgb);
-        let e_a = max_abs_err(&to_f64(&alpha), &r.alpha);
+        let e_rgb = max_abs_diff(&to_f64(&rgb), &r.rgb);
+        let e_a = max_abs_diff(&to_f64(&alpha), &r.alpha);
         // depth is Σw·z with z up to ~10: compare relative to the depth scale
-        let e_d = max_abs_err(&to_f64(&out.depth), &r.depth) / 10.0;
+        let e_d = max_abs_diff(&to_f64(&out.depth), &r.depth) / 10.0;
         println!("seed {seed}: rgb {e_rgb:.2e} alpha {e_a:.2e} depth/10 {e_d:.2e}");
         assert!(
             e_rgb <= 1e-4 && e_a <= 1e-4 && e_d <= 1e-4,
@@ -142,7 +139,7 @@ fn forward_matches_f64_reference_on_awkward_scenes() {
 
 /// Random upstream gradients for rgb, alpha and depth (a fixed linear loss).
 fn upstream(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-    let mut rng = common::Rng::new(seed);
+    let mut rng = common::splat::Rng::new(seed);
     let rgb = (0..3 * n).map(|_| rng.range(-1.0, 1.0) as f64).collect();
     let a = (0..n).map(|_| rng.range(-1.0, 1.0) as f64).collect();
     let d = (0..n).map(|_| 0.1 * rng.range(-1.0, 1.0) as f64).collect();

@@ -3,7 +3,8 @@
 
 mod common;
 
-use common::{load_gsplat_case, max_abs_err, random_scene, rel_err, to_f64, GsplatCase};
+use common::splat::{load_gsplat_case, random_scene, GsplatCase};
+use common::{max_abs_diff, rel_err, to_f64};
 use gsd::render::reference::{fd_gradients, render_f64, render_params, RefOutput, RefParams};
 use gsd::render::RenderSettings;
 
@@ -52,8 +53,8 @@ fn check_forward(name: &str) {
     };
     let out = render_f64(&case.splats, &case.cam, &gsplat_settings());
     let (rgb, alpha) = split_rgba(&case.out_img);
-    let e_rgb = max_abs_err(&out.rgb, &rgb);
-    let e_alpha = max_abs_err(&out.alpha, &alpha);
+    let e_rgb = max_abs_diff(&out.rgb, &rgb);
+    let e_alpha = max_abs_diff(&out.alpha, &alpha);
     let visible = out.projected.iter().filter(|g| g.is_some()).count();
     let (xy, xy_ref) = visible_pairs(&out, &case.xys, 2, |g| g.xy.to_vec());
     let (co, co_ref) = visible_pairs(&out, &case.conics, 3, |g| g.conic.to_vec());

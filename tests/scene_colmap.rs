@@ -1,6 +1,8 @@
 //! COLMAP sparse models (.txt and .bin fixtures written here) and the
 //! COLMAP scene loader.
 
+mod common;
+
 use gsd::scene::colmap::{self, ColmapCamera, ColmapImage, ColmapPoints};
 use gsd::scene::{self, make_split, LoadOptions, SceneFormat, ViewCount};
 use std::fmt::Write;
@@ -276,14 +278,10 @@ fn distorted_camera_is_refused_with_undistorter_hint() {
 
 #[test]
 fn fern_cameras_bin_reads() {
-    let root = std::env::var_os("GSD_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
-    let d = root.join("llff/fern/sparse/0");
-    if !d.join("cameras.bin").exists() {
-        println!("skipping: {} not found", d.display());
+    let Some(bin) = common::data("llff/fern/sparse/0/cameras.bin") else {
         return;
-    }
+    };
+    let d = bin.parent().unwrap().to_path_buf();
     let cams = colmap::read_cameras(&d).unwrap().unwrap();
     assert_eq!(cams.len(), 1);
     assert_eq!(cams[0].model, "SIMPLE_RADIAL");

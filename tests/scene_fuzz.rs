@@ -1,10 +1,11 @@
 //! The binary parsers (.npy, .npz, COLMAP .bin, PLY) on thousands of random
 //! and truncated inputs derived from real files: Err or Ok, never a panic.
 
+mod common;
+
 use gsd::scene::colmap::{self, ColmapCamera, ColmapImage, ColmapPoints};
 use gsd::scene::{init, npy};
 use std::panic::catch_unwind;
-use std::path::PathBuf;
 
 struct Rng(u64);
 impl Rng {
@@ -20,17 +21,8 @@ impl Rng {
 }
 
 fn data_file(rel: &str) -> Option<Vec<u8>> {
-    let root = std::env::var_os("GSD_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
-    let p = root.join(rel);
-    match std::fs::read(&p) {
-        Ok(b) => Some(b),
-        Err(_) => {
-            println!("skipping real file: {} not found", p.display());
-            None
-        }
-    }
+    let p = common::data(rel)?;
+    Some(std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
 }
 
 /// Truncations, bit flips, overwritten runs (often length fields) and

@@ -1,6 +1,8 @@
 //! Initial Gaussians, nearest-neighbour scales, PLY points, random points
 //! in the train frusta, and the in-memory (synthetic) scene.
 
+mod common;
+
 use gsd::render::camera::Camera;
 use gsd::scene::init::{self, mean_sq_dist_3nn, read_points_ply, write_points_ply, SH_C0};
 use gsd::scene::{
@@ -246,17 +248,13 @@ fn from_views_checks_sizes() {
 
 #[test]
 fn fern_triangulated_points_when_cached() {
-    let root = std::env::var_os("GSD_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
-    let fern = root.join("llff/fern");
+    let Some(fern) = common::data("llff/fern") else {
+        return;
+    };
+    // a cache that a run writes, not a fixture: its absence stays a plain skip
     let ply = init::default_cache_dir("fern").join("points_train_3.ply");
-    if !fern.exists() || !ply.exists() {
-        println!(
-            "skipping: {} or {} not found",
-            fern.display(),
-            ply.display()
-        );
+    if !ply.exists() {
+        println!("skipping: {} not cached", ply.display());
         return;
     }
     let opts = scene::LoadOptions::default();

@@ -1,25 +1,16 @@
 //! LLFF loader, split and initial points on the real fern scene.
 
+mod common;
+
 use gsd::scene::{
     self, colmap, describe, init_splats, initial_points, make_split, InitPoints, LoadOptions,
     SceneFormat, ViewCount,
 };
 use std::path::PathBuf;
 
-fn data_root() -> PathBuf {
-    std::env::var_os("GSD_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
-}
-
 fn fern_dir() -> Option<PathBuf> {
-    let d = data_root().join("llff/fern");
-    if d.join("poses_bounds.npy").exists() {
-        Some(d)
-    } else {
-        println!("skipping: {} not found", d.display());
-        None
-    }
+    let p = common::data("llff/fern/poses_bounds.npy")?;
+    Some(p.parent().unwrap().to_path_buf())
 }
 
 fn load_fern(resolution: u32) -> Option<scene::Scene> {

@@ -2,13 +2,13 @@
 //! cameras.npz of DTU's IDR/NeuS release): read back in C order for every dtype the reader
 //! accepts. Fixtures: scripts/make_npy_fixtures.py (numpy).
 
+mod common;
+
 use gsd::scene::npy::{self, parse_npy};
 use std::path::PathBuf;
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/npy")
-        .join(name)
+    common::fixture(&format!("npy/{name}"))
 }
 
 const DTYPES: [&str; 11] = [

@@ -1,13 +1,9 @@
 //! GPU radix sort and exclusive scan against CPU references (runs on lavapipe without a GPU).
 
-use gsd::gpu::Gpu;
-use gsd::render::sort::{exclusive_scan, RadixSort, Scan};
-use std::sync::OnceLock;
+mod common;
 
-fn gpu() -> &'static Gpu {
-    static GPU: OnceLock<Gpu> = OnceLock::new();
-    GPU.get_or_init(|| Gpu::new(None).expect("open a GPU adapter (lavapipe is enough)"))
-}
+use common::gpu;
+use gsd::render::sort::{exclusive_scan, RadixSort, Scan};
 
 /// xorshift64*: deterministic test data without a dependency.
 struct Rng(u64);
@@ -40,7 +36,7 @@ fn keys(rng: &mut Rng, n: usize, bits: u32, distinct: u32) -> Vec<u32> {
 }
 
 fn gpu_sort(sorter: &RadixSort, keys: &[u32], values: &[u32], bits: u32) -> (Vec<u32>, Vec<u32>) {
-    let gpu = gpu();
+    let gpu = &gpu();
     let kb = gpu.buffer_from("keys", keys);
     let vb = gpu.buffer_from("values", values);
     let mut enc = gpu.device.create_command_encoder(&Default::default());
@@ -76,7 +72,7 @@ fn check_sort(sorter: &RadixSort, n: usize, bits: u32, distinct: u32, seed: u64)
 
 #[test]
 fn sort_small_and_odd_sizes() {
-    let sorter = RadixSort::new(gpu());
+    let sorter = RadixSort::new(&gpu());
     for &n in &[0usize, 1, 2, 7, 255, 256, 1000, 2048, 2049, 65537] {
         for &bits in &[1u32, 4, 13, 32] {
             check_sort(&sorter, n, bits, 50, n as u64 * 31 + bits as u64 + 1);
@@ -86,7 +82,7 @@ fn sort_small_and_odd_sizes() {
 
 #[test]
 fn sort_large_with_duplicates() {
-    let sorter = RadixSort::new(gpu());
+    let sorter = RadixSort::new(&gpu());
     // Few distinct keys (heavy ties) and nearly unique keys; even and odd pass counts.
     check_sort(&sorter, 1_000_000, 13, 300, 7);
     check_sort(&sorter, 1_000_000, 32, u32::MAX, 8);
@@ -97,7 +93,7 @@ fn sort_large_with_duplicates() {
 fn sort_block_size_does_not_change_results() {
     // (4, 8) is what GPUs get from `RadixSort::new`; the rest are extremes.
     for (digit_bits, items) in [(4u32, 1u32), (4, 8), (4, 255), (8, 1), (8, 100), (8, 2047)] {
-        let sorter = RadixSort::with_shape(gpu(), digit_bits, items);
+        let sorter = RadixSort::with_shape(&gpu(), digit_bits, items);
         // One item per thread means tiny blocks and a huge histogram: keep n small there.
         let sizes: &[usize] = if items == 1 {
             &[300, 65537]
@@ -115,7 +111,7 @@ fn sort_block_size_does_not_change_results() {
 
 #[test]
 fn sort_reuses_and_grows_scratch() {
-    let sorter = RadixSort::new(gpu());
+    let sorter = RadixSort::new(&gpu());
     for (i, &n) in [1000usize, 70_000, 500, 300_000].iter().enumerate() {
         check_sort(&sorter, n, 24, 5000, 100 + i as u64);
     }
@@ -124,7 +120,7 @@ fn sort_reuses_and_grows_scratch() {
 #[test]
 fn sort_twice_in_one_encoder() {
     // Scratch is shared by both sorts recorded into the same command buffer.
-    let gpu = gpu();
+    let gpu = &gpu();
     let sorter = RadixSort::new(gpu);
     let mut rng = Rng(42);
     let a = keys(&mut rng, 10_000, 16, 100);
@@ -143,7 +139,7 @@ fn sort_twice_in_one_encoder() {
 }
 
 fn check_scan(scan: Option<&Scan>, n: usize, seed: u64) {
-    let gpu = gpu();
+    let gpu = &gpu();
     let mut rng = Rng(seed);
     // Values up to 1000 keep the totals for 3M elements below 2^32.
     let input: Vec<u32> = (0..n).map(|_| rng.next() % 1000).collect();

@@ -4,8 +4,10 @@
 //! initial latents and augmentation noise, ≤ 1e-4 relative error; and `gsd video` end to end
 //! on a pipeline folder written here.
 
-mod nets_common;
+mod common;
 
+use common::nets::*;
+use common::{ctx, rel_err};
 use gsd::nets::hub::PipelineDir;
 use gsd::nets::weights::Weights;
 use gsd::prior::svd_condition::SvdConditioning;
@@ -13,13 +15,10 @@ use gsd::prior::svd_sample::{
     condition, decode_frames, read_picture, sample_latents, sample_latents_with, SampleNoise,
     SampleSettings, SvdPipeline,
 };
-use nets_common::*;
 use std::path::{Path, PathBuf};
 
 fn svd(p: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/svd")
-        .join(p)
+    common::fixture(&format!("svd/{p}"))
 }
 
 fn copy(from: &Path, to: &Path) {

@@ -3,7 +3,7 @@
 //! requeueing a pre-empted task (stub gsd exiting 75), and one local end-to-end table on the
 //! synthetic scene.
 
-mod nets_common;
+mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -596,7 +596,7 @@ fn lpips_weights_given_later_fill_the_column() {
     assert!(o.status.success());
     assert!(stdout(&o).contains("LPIPS n/a: no LPIPS weights"));
     let weights = tmp.join("lpips_alex.safetensors");
-    nets_common::lpips_fixture_weights("lpips_alex")
+    common::nets::lpips_fixture_weights("lpips_alex")
         .save(&weights, None)
         .unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_gsd"))

@@ -1,5 +1,7 @@
 //! Config presets, overrides and errors; checkpoint serialisation and corruption (no GPU).
 
+mod common;
+
 use clap::Parser;
 use gsd::splat::Splats;
 use gsd::train::adam::AdamState;
@@ -132,17 +134,9 @@ fn prior_none_selects_the_fewshot_presets() {
     assert_eq!((c.dataset.as_str(), c.drop.rate), ("llff", 0.3));
 
     // a real LLFF scene, when the data is there: --prior none (the default) is llff_fewshot
-    let data = std::env::var_os("GSD_DATA")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
-    let fern = data.join("llff/fern");
-    if !fern.is_dir() {
-        eprintln!(
-            "skipping the LLFF part: {} not found (set GSD_DATA)",
-            fern.display()
-        );
+    let Some(fern) = common::data("llff/fern") else {
         return;
-    }
+    };
     let a = train_args(&["--scene", fern.to_str().unwrap()]);
     let c = gsd::cli::commands_train_config(&a).unwrap();
     assert_eq!(c, TrainConfig::preset("llff_fewshot").unwrap());

@@ -3,6 +3,8 @@
 //! rate. Each run must either continue bit-identically or stop with an error that names what
 //! went wrong, never leaving a bad checkpoint behind.
 
+mod common;
+
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
@@ -55,10 +57,10 @@ fn options(out: &Path, config: TrainConfig, resume: bool, stop_after: Option<u32
     }
 }
 
-/// One GPU for the in-process runs, taken in turn (the machine has few cores).
-fn gpu() -> std::sync::MutexGuard<'static, Gpu> {
+/// The shared GPU for the in-process runs, taken in turn (the machine has few cores).
+fn gpu_in_turn() -> std::sync::MutexGuard<'static, Gpu> {
     static GPU: OnceLock<Mutex<Gpu>> = OnceLock::new();
-    GPU.get_or_init(|| Mutex::new(Gpu::new(None).expect("a GPU adapter (lavapipe)")))
+    GPU.get_or_init(|| Mutex::new(common::own_gpu()))
         .lock()
         .unwrap_or_else(|e| e.into_inner())
 }
@@ -68,7 +70,7 @@ fn straight() -> &'static Path {
     static RUN: OnceLock<PathBuf> = OnceLock::new();
     RUN.get_or_init(|| {
         let out = dir("straight");
-        trainer::train(&gpu(), &options(&out, config(), false, None)).unwrap();
+        trainer::train(&gpu_in_turn(), &options(&out, config(), false, None)).unwrap();
         out
     })
 }
@@ -113,20 +115,20 @@ fn retention_keeps_the_newest_two_and_the_final_checkpoint() {
     c.iters = 50;
     let mut o = options(&out, c, false, None);
     o.iters = Some(50);
-    trainer::train(&gpu(), &o).unwrap();
+    trainer::train(&gpu_in_turn(), &o).unwrap();
     assert_eq!(steps(&out), vec![50, 40, 30]);
 }
 
 #[test]
 fn a_truncated_newest_checkpoint_resumes_from_the_previous_one() {
     let out = dir("truncated");
-    trainer::train(&gpu(), &options(&out, config(), false, Some(20))).unwrap();
+    trainer::train(&gpu_in_turn(), &options(&out, config(), false, Some(20))).unwrap();
     assert_eq!(steps(&out), vec![20, 10]);
     let newest = checkpoint::checkpoint_path(&out, 20);
     let bytes = std::fs::read(&newest).unwrap();
     std::fs::write(&newest, &bytes[..bytes.len() * 2 / 3]).unwrap();
     // resumes from step 10 (with a warning naming ckpt_000020) and rewrites 20 on the way
-    trainer::train(&gpu(), &options(&out, config(), true, None)).unwrap();
+    trainer::train(&gpu_in_turn(), &options(&out, config(), true, None)).unwrap();
     checkpoint::load(&newest).unwrap();
     assert_same_final_model(straight(), &out);
 }
@@ -142,7 +144,7 @@ fn a_failed_checkpoint_write_names_the_path_and_keeps_the_previous_one() {
         std::process::id()
     ));
     std::fs::create_dir_all(blocker.join("x")).unwrap();
-    let e = trainer::train(&gpu(), &options(&out, config(), false, None)).unwrap_err();
+    let e = trainer::train(&gpu_in_turn(), &options(&out, config(), false, None)).unwrap_err();
     let e = format!("{e:#}");
     assert!(
         e.contains(&checkpoint::checkpoint_path(&out, 20).display().to_string()),
@@ -152,7 +154,7 @@ fn a_failed_checkpoint_write_names_the_path_and_keeps_the_previous_one() {
     checkpoint::load(&checkpoint::checkpoint_path(&out, 10)).unwrap();
     // once the disk is fixed the run resumes from step 10 and ends as a straight run
     std::fs::remove_dir_all(&blocker).unwrap();
-    trainer::train(&gpu(), &options(&out, config(), true, None)).unwrap();
+    trainer::train(&gpu_in_turn(), &options(&out, config(), true, None)).unwrap();
     assert_same_final_model(straight(), &out);
 }
 
@@ -166,7 +168,7 @@ fn a_diverging_learning_rate_stops_at_that_step_without_a_bad_checkpoint() {
     c.lr.sh_dc = 3e38;
     let e = format!(
         "{:#}",
-        trainer::train(&gpu(), &options(&out, c, false, None)).unwrap_err()
+        trainer::train(&gpu_in_turn(), &options(&out, c, false, None)).unwrap_err()
     );
     let at: u32 = e
         .split("training diverged at step ")
@@ -293,7 +295,7 @@ fn sigterm_checkpoints_exits_75_and_resumes_bit_identically() {
 #[test]
 fn the_guard_finds_the_first_non_finite_element_and_nothing_else() {
     use gsd::train::finite::{FiniteGuard, NonFinite, TENSORS};
-    let gpu = gpu();
+    let gpu = gpu_in_turn();
     // extremes that are finite: largest, smallest normal, subnormal, negative zero
     let mut clean: Vec<f32> = (0..70_000).map(|i| (i as f32 * 0.37).sin() * 1e3).collect();
     clean[10] = f32::MAX;

@@ -2,6 +2,9 @@
 //! (Eq. 13-14) against ground-truth depth maps, opacity decay in the densification window,
 //! DropGaussian, monocular-map input errors, and a bit-identical resume with all of them on.
 
+mod common;
+
+use common::gpu;
 use gsd::gpu::Gpu;
 use gsd::prior::mono_depth::{self, MonoDepthSource};
 use gsd::scene::npy::{read_npy, save_npy_f32, write_npy_f64};
@@ -12,10 +15,6 @@ use gsd::train::log::LogRecord;
 use gsd::train::regularise::{opacity_decay_f64, Regularisers};
 use gsd::train::trainer::{self, TrainOptions, Trainer};
 use std::path::{Path, PathBuf};
-
-fn gpu() -> Gpu {
-    Gpu::new(None).expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
-}
 
 /// A fresh folder, unique per call (the tests of this file run in parallel).
 fn tmp(name: &str) -> PathBuf {
@@ -206,7 +205,7 @@ fn depth_loss_from_step_and_missing_maps() {
 /// that forces ~100 chunks, and with the real limit: both exactly the CPU sum.
 #[test]
 fn chunked_add_assign_matches_the_cpu_sum() {
-    let mut gpu = gpu();
+    let mut gpu = common::own_gpu();
     let n = 100_003usize;
     let mut rng = gsd::rng::Rng::new(11);
     let a: Vec<f32> = (0..n).map(|_| rng.normal()).collect();

@@ -1,6 +1,8 @@
 //! A run stopped and resumed is bit-identical to a straight run (parameters, Adam moments,
 //! densification statistics, RNG state), densification and an opacity reset included.
 
+mod common;
+
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
@@ -41,7 +43,7 @@ fn train(gpu: &Gpu, dir: &Path, resume: bool, stop_after: Option<u32>) {
 
 #[test]
 fn stop_and_resume_is_bit_identical() {
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let base = std::env::temp_dir().join(format!("gsd_resume_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let (a, b) = (base.join("straight"), base.join("resumed"));

@@ -1,9 +1,8 @@
 //! End to end on the synthetic scene: a short training run whose loss decreases, then export
 //! (PLY round trip) and eval (metrics.json, table) of that run.
 
-mod nets_common;
+mod common;
 
-use gsd::gpu::Gpu;
 use gsd::train::checkpoint::RunInfo;
 use gsd::train::config::TrainConfig;
 use gsd::train::trainer::{self, TrainOptions, TrainReport};
@@ -18,7 +17,7 @@ fn run() -> &'static (PathBuf, TrainReport) {
     RUN.get_or_init(|| {
         let dir = std::env::temp_dir().join(format!("gsd_train_smoke_{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let gpu = Gpu::new(None).expect("a GPU adapter (lavapipe)");
+        let gpu = common::gpu();
         let mut config = TrainConfig::preset("synthetic").unwrap();
         config.iters = ITERS;
         config.log_every = 10;
@@ -96,7 +95,7 @@ fn export_round_trips_through_ply() {
 #[test]
 fn eval_writes_metrics_and_a_table() {
     let (dir, _) = run();
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let m = gsd::eval::evaluate_run(&gpu, dir).unwrap();
     assert_eq!(m.images.len(), 3, "synthetic test views: 0, 8, 16");
     assert_eq!(m.views, "3");
@@ -166,7 +165,7 @@ fn eval_reports_lpips_with_weights() {
     std::fs::remove_file(dir.join("metrics.json")).ok();
     // the generated fixture trunk + real v0.1 heads, as one state-dict file
     let weights = tmp.join("lpips_alex.safetensors");
-    nets_common::lpips_fixture_weights("lpips_alex")
+    common::nets::lpips_fixture_weights("lpips_alex")
         .save(&weights, None)
         .unwrap();
     let cli = <gsd::cli::Cli as clap::Parser>::try_parse_from([
@@ -197,7 +196,7 @@ fn eval_reports_lpips_with_weights() {
     assert!(!table.contains("n/a"), "{table}");
 
     // the eval API agrees with a direct LPIPS of the same images (the saved PNGs)
-    let gpu = std::sync::Arc::new(Gpu::new(None).unwrap());
+    let gpu = common::gpu();
     let scorer = gsd::eval::LpipsScorer::new(gpu, gsd::nets::LpipsNet::Alex, &weights).unwrap();
     let name = std::path::Path::new(&m_first_name(&dir)).to_path_buf();
     let load = |p: std::path::PathBuf| {
@@ -214,7 +213,7 @@ fn eval_reports_lpips_with_weights() {
     let d = scorer.score(&p, &g, w, h).unwrap();
     assert!(d.is_finite() && d > 0.0);
     // wrong trunk for the file: an error naming it
-    let gpu = std::sync::Arc::new(Gpu::new(None).unwrap());
+    let gpu = common::gpu();
     let err = gsd::eval::LpipsScorer::new(gpu, gsd::nets::LpipsNet::Vgg, &weights)
         .err()
         .expect("alex file as vgg");

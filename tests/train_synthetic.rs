@@ -1,11 +1,12 @@
 //! The built-in synthetic scene: deterministic, fast, forward-facing, with known depth.
 
-use gsd::gpu::Gpu;
+mod common;
+
 use gsd::scene::{self, make_split, synthetic, ViewCount};
 
 #[test]
 fn synthetic_scene_is_deterministic_and_complete() {
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let t = std::time::Instant::now();
     let a = synthetic::build(&gpu, 0).unwrap();
     let secs = t.elapsed().as_secs_f64();
@@ -31,7 +32,7 @@ fn synthetic_scene_is_deterministic_and_complete() {
 
 #[test]
 fn ground_truth_depth_is_within_bounds() {
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let cam = synthetic::cameras()[5];
     let depth = synthetic::render_depth(&gpu, 0, &cam).unwrap();
     assert_eq!(depth.len(), 256 * 192);
@@ -57,7 +58,7 @@ fn extent_scale_multiplies_the_camera_extent() {
     use gsd::train::checkpoint::RunInfo;
     use gsd::train::config::TrainConfig;
     use gsd::train::trainer::{self, Trainer};
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let run = RunInfo {
         scene: "synthetic".into(),
         views: "3".into(),
@@ -96,7 +97,7 @@ fn psnr_rgb(a: &[f32], b: &[f32]) -> f64 {
 /// cell edges was decided by the sort order of coplanar splats, which follows the camera).
 #[test]
 fn ground_truth_is_robust_to_tiny_depth_changes() {
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let gt = synthetic::ground_truth(0);
     let mut moved = gt.clone();
     let mut rng = gsd::rng::Rng::new(7);

@@ -2,6 +2,8 @@
 //! the same step (`--step` for an earlier checkpoint; at a densification step, for the model
 //! before that round), and measuring them leaves the run bit-identical. `--train-views`.
 
+mod common;
+
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
@@ -54,7 +56,7 @@ fn fresh(tag: &str, a: &str, b: &str) -> (PathBuf, PathBuf, PathBuf) {
 
 #[test]
 fn logged_test_metrics_match_eval_and_change_nothing() {
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let (base, a, b) = fresh("test_every", "plain", "tested");
     train(&gpu, &a, 0);
     train(&gpu, &b, 20);
@@ -130,7 +132,7 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
 /// round (as 3DGS's training_report): equal to `gsd eval` of a run that skips that round.
 #[test]
 fn test_metrics_at_a_densification_step_precede_it() {
-    let gpu = Gpu::new(None).unwrap();
+    let gpu = common::gpu();
     let (base, a, b) = fresh("test_densify", "densified", "skipped");
     train_with(&gpu, &a, 10, 5, 10); // densifies at step 10
     train_with(&gpu, &b, 0, 10, 10); // its first round would be at 20: none before 20

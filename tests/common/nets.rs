@@ -1,25 +1,14 @@
-//! Shared helpers of the network parity tests: fixture files, relative errors.
-#![allow(dead_code)]
+//! The network parity tests' fixtures: io files, relative-error reports, the generated
+//! weights of the fixture specs.
 
+use super::{max_rel_err, rel_err};
 use gsd::nets::weights::{HostTensor, Weights};
 use gsd::nn::{Ctx, Tensor};
 use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
 
-pub fn gpu() -> Arc<gsd::gpu::Gpu> {
-    static GPU: OnceLock<Arc<gsd::gpu::Gpu>> = OnceLock::new();
-    GPU.get_or_init(|| Arc::new(gsd::gpu::Gpu::new(None).expect("a wgpu adapter (lavapipe works)")))
-        .clone()
-}
-
-pub fn ctx() -> Ctx {
-    Ctx::new(gpu())
-}
-
-pub fn fixture(path: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/nn")
-        .join(path)
+/// `tests/fixtures/nn/{path}` (committed: must exist).
+pub fn nn_fixture(path: &str) -> PathBuf {
+    super::fixture(&format!("nn/{path}"))
 }
 
 /// The tensors of one io file.
@@ -27,7 +16,7 @@ pub struct Io(pub Weights);
 
 impl Io {
     pub fn load(path: &str) -> Io {
-        Io(Weights::from_file(&fixture(path)).unwrap())
+        Io(Weights::from_file(&nn_fixture(path)).unwrap())
     }
 
     pub fn host(&self, name: &str) -> &HostTensor {
@@ -42,28 +31,6 @@ impl Io {
     }
 }
 
-/// ‖a − b‖ / ‖b‖ in f64.
-pub fn rel_err(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len(), "lengths differ");
-    let (mut num, mut den) = (0f64, 0f64);
-    for (&x, &y) in a.iter().zip(b) {
-        num += (x as f64 - y as f64).powi(2);
-        den += (y as f64).powi(2);
-    }
-    (num / den.max(1e-300)).sqrt()
-}
-
-/// max |a − b| / max |b|.
-pub fn max_rel(a: &[f32], b: &[f32]) -> f64 {
-    let m = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs() as f64)
-        .fold(0.0, f64::max);
-    let s = b.iter().map(|y| y.abs() as f64).fold(0.0, f64::max);
-    m / s.max(1e-300)
-}
-
 /// Compares a GPU tensor with a fixture tensor (shape and relative error).
 pub fn compare(ctx: &Ctx, what: &str, t: &Tensor, want: &HostTensor) -> f64 {
     assert_eq!(t.shape(), want.shape.as_slice(), "{what}: shape");
@@ -71,7 +38,7 @@ pub fn compare(ctx: &Ctx, what: &str, t: &Tensor, want: &HostTensor) -> f64 {
     let e = rel_err(&got, &want.data);
     eprintln!(
         "{what}: rel err {e:.2e} (max abs err / absmax {:.2e})",
-        max_rel(&got, &want.data)
+        max_rel_err(&got, &want.data)
     );
     e
 }
@@ -104,9 +71,9 @@ pub fn splitmix_uniform(key: &str, numel: usize, bound: f32) -> Vec<f32> {
 
 /// model.safetensors plus the generated trunk of fixture `name`.
 pub fn lpips_fixture_weights(name: &str) -> Weights {
-    let mut w = Weights::from_file(&fixture(&format!("{name}/model.safetensors"))).unwrap();
+    let mut w = Weights::from_file(&nn_fixture(&format!("{name}/model.safetensors"))).unwrap();
     let cfg: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(fixture(&format!("{name}/config.json"))).unwrap(),
+        &std::fs::read_to_string(nn_fixture(&format!("{name}/config.json"))).unwrap(),
     )
     .unwrap();
     let tensors = cfg["trunk"]["tensors"].as_object().unwrap();

@@ -1,19 +1,8 @@
-//! Shared helpers of the nn tests: f64 CPU reference ops, finite-difference VJPs and a
-//! GPU-vs-CPU op checker.
-#![allow(dead_code)]
+//! The nn tests' references: f64 CPU ops, finite-difference VJPs and a GPU-vs-CPU op
+//! checker.
 
+use super::max_rel_err;
 use gsd::nn::{Ctx, Tensor};
-use std::sync::{Arc, OnceLock};
-
-pub fn gpu() -> Arc<gsd::gpu::Gpu> {
-    static GPU: OnceLock<Arc<gsd::gpu::Gpu>> = OnceLock::new();
-    GPU.get_or_init(|| Arc::new(gsd::gpu::Gpu::new(None).expect("a wgpu adapter (lavapipe works)")))
-        .clone()
-}
-
-pub fn ctx() -> Ctx {
-    Ctx::new(gpu())
-}
 
 /// Deterministic uniform values in [lo, hi).
 pub fn rand(n: usize, seed: u64, lo: f64, hi: f64) -> Vec<f64> {
@@ -333,21 +322,6 @@ pub fn vjp_fd(f: &dyn Fn(&[T]) -> T, inputs: &[T], g: &[f64], h: f64) -> Vec<Vec
     out
 }
 
-/// max |a − b| / max |b| (b the reference; absolute when b is all zero).
-pub fn rel_err(a: &[f32], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len(), "lengths differ");
-    let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-30);
-    let err = a
-        .iter()
-        .zip(b)
-        .fold(0.0f64, |m, (x, y)| m.max((*x as f64 - y).abs()));
-    if scale < 1e-20 {
-        err
-    } else {
-        err / scale
-    }
-}
-
 pub fn upload(ctx: &Ctx, t: &T) -> Tensor {
     let v: Vec<f32> = t.data.iter().map(|&x| x as f32).collect();
     ctx.from_slice(&v, &t.shape).unwrap()
@@ -383,7 +357,7 @@ pub fn check(
     let y = gpu_op(ctx, &xs).unwrap_or_else(|e| panic!("{name}: {e:#}"));
     let want = cpu(&inputs);
     assert_eq!(y.shape(), want.shape.as_slice(), "{name}: output shape");
-    let e = rel_err(&ctx.to_vec(&y), &want.data);
+    let e = max_rel_err(&ctx.to_vec(&y), &want.data);
     assert!(
         e <= tol_fwd,
         "{name}: forward rel err {e:.3e} > {tol_fwd:.1e}"
@@ -397,7 +371,7 @@ pub fn check(
             .get(x)
             .unwrap_or_else(|| panic!("{name}: no gradient for input {k}"));
         assert_eq!(gx.shape(), x.shape(), "{name}: gradient {k} shape");
-        let e = rel_err(&ctx.to_vec(gx), &fd[k]);
+        let e = max_rel_err(&ctx.to_vec(gx), &fd[k]);
         assert!(
             e <= tol_bwd,
             "{name}: backward of input {k} rel err {e:.3e} > {tol_bwd:.1e}"
