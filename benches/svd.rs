@@ -1,29 +1,45 @@
 //! Stable Video Diffusion throughput: `cargo bench --bench svd`. One line per case:
-//! `svd <case> ms=<median> gflops=<FLOPs from the shapes / median> peak_mib=<pool bytes>`
-//! (plus the dispatches per call: small configs are dispatch-bound on CPU adapters).
+//! `svd <net> <config> <case> <shape> ms=<median> gflop=<FLOPs of one call, from the shapes>
+//! gflops=<gflop / median> vs_gemm=<gflops / the GEMM baseline's> peak_mib=<pool bytes>
+//! dispatches=<per call>`.
+//! The baseline, `svd gemm 2048x2048x1024` (as benches/nn.rs measures it, f16 weights where
+//! the adapter has f16), runs first in the same process; the networks are GEMM-bound, so
+//! vs_gemm says how much of the adapter's matrix throughput a call reaches.
 //!
-//! - `unet tiny`: the fixture config (tests/fixtures/svd/unet) with seeded random weights,
-//!   B=1, 3 frames of 12×16 latents;
-//! - `unet full`: the published img2vid-xt config with seeded random f16 weights made in
-//!   memory, one call at 2 frames of 256×256 px (latent 32×32); opt-in with SVD_BENCH_FULL=1
-//!   (minutes on lavapipe; SVD_BENCH_FULL_LATENT=16 for a 128×128 px call), after
-//!   `gemm 2048x2048x1024 f16` measured as benches/nn.rs does,
-//!   and their ratio (the goal is ≥ 0.5: the UNet is GEMM-bound);
-//! - `unet plan`: the peak device memory a 14-frame 576×1024 call needs by the plan below,
-//!   computed from the shapes (not run).
+//! - `unet tiny`: the fixture config (tests/fixtures/svd/unet), B=1, 3 frames of 12×16 latents;
+//!   `unet full`: the published img2vid-xt config, one call at 2 frames of 256×256 px (latent
+//!   32×32; the goal is vs_gemm ≥ 0.5); `unet plan`: the peak device memory a 14-frame
+//!   576×1024 call needs by the plan below, computed from the shapes (not run);
+//! - `vae tiny|full`: encode (posterior mean), decode (2 frames as one video) and encode with
+//!   the input gradient through `encode_checkpointed` (what the GSD loop needs), 2 frames of
+//!   64×64 (tiny) or SVD_BENCH_VAE_SIZE² px (full, default 256);
+//! - `clip tiny|full`: the image encoder (`image_embeds`), B=1 at the config's image_size
+//!   (the fixture's 32, the published 224).
 //!
-//! FLOPs count convs, linears and the two attention products (2 per multiply-add); norms,
-//! activations and copies are not counted. Peak bytes: the buffer pool's live + free bytes
-//! after the call (the pool keeps what it allocates; it is trimmed before each case), so
-//! weights included. SVD_BENCH_RUNS sets the timed runs (default 3; the full case runs once
-//! after a warm-up).
+//! Full-size cases use seeded random weights made in memory (no files), f16 on the device
+//! where the adapter has it, and run only with SVD_BENCH_FULL=1 (minutes on lavapipe).
+//! Environment: SVD_BENCH_RUNS timed runs per case (default 3; full cases run once after the
+//! warm-up), SVD_BENCH_FULL=1 the full-size cases, SVD_BENCH_FULL_LATENT the full UNet's
+//! latent side (default 32; 16 for a 128×128 px call on slow adapters), SVD_BENCH_VAE_SIZE
+//! the full VAE's H = W (default 256), SVD_BENCH_ONLY=unet|vae|clip one network.
+//!
+//! FLOPs count convs, linears and the attention products (2 per multiply-add); norms,
+//! activations and copies are not counted (a backward as 2× the forward plus the
+//! checkpoint's recomputation). Peak bytes: the buffer pool's live + free bytes after the
+//! timed runs (the pool is trimmed before them and keeps what it allocates), so weights
+//! included.
 
 use gsd::nets::svd_unet::{UNetSpatioTemporalConditionModel, UNetSpatioTemporalConfig};
-use gsd::nets::Weights;
+use gsd::nets::svd_vae::{AutoencoderKLTemporalDecoder, AutoencoderKLTemporalDecoderConfig};
+use gsd::nets::{ClipVisionConfig, ClipVisionModel, Weights};
 use gsd::nn::{Ctx, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
 
+/// Frames of the VAE cases.
+const FRAMES: usize = 2;
+
+/// Seeded values in [-0.5, 0.5).
 fn values(n: usize, seed: u32) -> Vec<f32> {
     let mut s = seed;
     (0..n)
@@ -41,11 +57,26 @@ fn env_usize(name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
-/// Median ms of `runs` calls of `f` (each submitted and waited for) after one warm-up.
-fn time(ctx: &Ctx, runs: usize, f: &dyn Fn() -> Tensor) -> f64 {
-    let _ng = ctx.no_grad();
+/// What [`time`] measured.
+struct Timing {
+    /// Median of the timed runs.
+    ms: f64,
+    /// Pool live + free bytes after the runs.
+    peak_bytes: u64,
+    /// Dispatches of one call (the warm-up's).
+    dispatches: u64,
+}
+
+/// Times `f` (each call submitted and waited for): one warm-up, then `runs` timed calls.
+/// The caller decides about gradients (`ctx.no_grad()` for inference cases).
+fn time(ctx: &Ctx, runs: usize, f: &dyn Fn() -> Tensor) -> Timing {
+    // recorded uploads may still use idle pool buffers: submit them before the trim
+    ctx.sync();
+    ctx.trim_pool();
+    let d0 = ctx.dispatch_count();
     drop(f());
     ctx.sync();
+    let dispatches = ctx.dispatch_count() - d0;
     let mut ms: Vec<f64> = (0..runs.max(1))
         .map(|_| {
             let t = Instant::now();
@@ -56,12 +87,43 @@ fn time(ctx: &Ctx, runs: usize, f: &dyn Fn() -> Tensor) -> f64 {
         })
         .collect();
     ms.sort_by(f64::total_cmp);
-    ms[ms.len() / 2]
+    let s = ctx.pool_stats();
+    Timing {
+        ms: ms[ms.len() / 2],
+        peak_bytes: s.live_bytes + s.free_bytes,
+        dispatches,
+    }
 }
 
-fn pool_bytes(ctx: &Ctx) -> u64 {
-    let s = ctx.pool_stats();
-    s.live_bytes + s.free_bytes
+/// The summary line of one case; returns its GFLOP/s.
+fn report(what: &str, flops: f64, t: &Timing, gemm: f64, extra: &str) -> f64 {
+    let gflops = flops / t.ms / 1e6;
+    println!(
+        "svd {what} ms={:.1} gflop={:.4} gflops={gflops:.2} vs_gemm={:.3} peak_mib={} \
+         dispatches={}{extra}",
+        t.ms,
+        flops / 1e9,
+        gflops / gemm,
+        t.peak_bytes >> 20,
+        t.dispatches
+    );
+    gflops
+}
+
+/// `nn gemm 2048x2048x1024 A·Wᵀ` as benches/nn.rs measures it: the baseline of the ratios.
+fn large_gemm(ctx: &Ctx, runs: usize) -> f64 {
+    let (m, n, k) = (2048, 2048, 1024);
+    let a = ctx.from_slice(&values(m * k, 1), &[m, k]).unwrap();
+    let w = ctx.weight(&values(n * k, 2), &[n, k]).unwrap();
+    let _ng = ctx.no_grad();
+    let t = time(ctx, runs, &|| ctx.linear(&a, &w, None).unwrap());
+    let gflops = 2.0 * (m * n * k) as f64 / t.ms / 1e6;
+    println!(
+        "svd gemm {m}x{n}x{k} A·Wᵀ w={:?} ms={:.2} gflops={gflops:.1} (baseline)",
+        w.dtype(),
+        t.ms
+    );
+    gflops
 }
 
 /// FLOPs of one UNet call on [B, F, C, h, w], walking the blocks as the model builds them.
@@ -245,7 +307,7 @@ fn unet_case(
     config: &UNetSpatioTemporalConfig,
     weights: &Weights,
     (b, f, h, w): (usize, usize, usize, usize),
-    runs: usize,
+    (runs, gemm): (usize, f64),
 ) -> f64 {
     ctx.trim_pool();
     let t = Instant::now();
@@ -259,55 +321,28 @@ fn unet_case(
     let context = ctx.from_slice(&values(b * dc, 2), &[b, 1, dc]).unwrap();
     let ids: Vec<f32> = (0..b).flat_map(|_| [6.0, 127.0, 0.02]).collect();
     let ts = vec![0.4; b];
-    let d0 = ctx.dispatch_count();
-    let ms = time(ctx, runs, &|| {
+    let _ng = ctx.no_grad();
+    let timing = time(ctx, runs, &|| {
         model.forward(ctx, &sample, &ts, &context, &ids).unwrap()
     });
-    let dispatches = (ctx.dispatch_count() - d0) / (runs.max(1) as u64 + 1);
-    let flops = unet_flops(config, b, f, h, w);
-    let gflops = flops / ms / 1e6;
-    println!(
-        "svd unet {name} b={b} f={f} latent={h}x{w} ms={ms:.1} gflop={:.1} gflops={gflops:.2} \
-         peak_mib={} planned_peak_mib={} dispatches={dispatches} load_s={load_s:.1}",
-        flops / 1e9,
-        pool_bytes(ctx) >> 20,
-        planned_peak(ctx, config, weights.f16, (b * f, h, w)) >> 20
-    );
-    gflops
+    let planned = planned_peak(ctx, config, weights.f16, (b * f, h, w));
+    report(
+        &format!("unet {name} b={b} f={f} latent={h}x{w}"),
+        unet_flops(config, b, f, h, w),
+        &timing,
+        gemm,
+        &format!(" planned_peak_mib={} load_s={load_s:.1}", planned >> 20),
+    )
 }
 
-/// `nn gemm 2048x2048x1024 A·Wᵀ w=F16` as benches/nn.rs measures it.
-fn large_gemm(ctx: &Ctx, runs: usize) -> f64 {
-    let (m, n, k) = (2048, 2048, 1024);
-    let a = ctx.from_slice(&values(m * k, 1), &[m, k]).unwrap();
-    let w = ctx.weight(&values(n * k, 2), &[n, k]).unwrap();
-    let ms = time(ctx, runs, &|| ctx.linear(&a, &w, None).unwrap());
-    let gflops = 2.0 * (m * n * k) as f64 / ms / 1e6;
-    println!(
-        "svd gemm {m}x{n}x{k} A·Wᵀ w={:?} ms={ms:.2} gflops={gflops:.1}",
-        w.dtype()
-    );
-    gflops
-}
-
-fn main() {
-    let gpu = Arc::new(gsd::gpu::Gpu::new(None).expect("a wgpu adapter"));
-    eprintln!("adapter: {} (f16: {})", gpu.info.name, gpu.info.f16);
-    let ctx = Ctx::new(gpu);
-    let runs = env_usize("SVD_BENCH_RUNS", 3);
+fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
     let tiny_text = include_str!("../tests/fixtures/svd/unet/config.json");
     let tiny = UNetSpatioTemporalConfig::from_json(tiny_text).unwrap();
-    unet_case(
-        &ctx,
-        "tiny",
-        &tiny,
-        &Weights::random(1),
-        (1, 3, 12, 16),
-        runs,
-    );
+    let tiny_w = Weights::random(1);
+    unet_case(ctx, "tiny", &tiny, &tiny_w, (1, 3, 12, 16), (runs, gemm));
     let full = UNetSpatioTemporalConfig::published();
-    let (wb, params) = weight_bytes(&ctx, &full, true);
-    let plan = planned_peak(&ctx, &full, true, (14, 72, 128));
+    let (wb, params) = weight_bytes(ctx, &full, true);
+    let plan = planned_peak(ctx, &full, true, (14, 72, 128));
     println!(
         "svd unet plan f=14 576x1024 (latent 72x128) params={params} weights_mib={} \
          planned_peak_mib={} gflop={:.0} (computed, not run)",
@@ -315,22 +350,263 @@ fn main() {
         plan >> 20,
         unet_flops(&full, 1, 14, 72, 128) / 1e9
     );
-    eprintln!(
-        "svd unet full b=1 f=2 latent=32x32: gflop={:.1} planned_peak_mib={}",
-        unet_flops(&full, 1, 2, 32, 32) / 1e9,
-        planned_peak(&ctx, &full, true, (2, 32, 32)) >> 20
-    );
-    if std::env::var("SVD_BENCH_FULL").is_ok_and(|v| v == "1") {
-        let gemm = large_gemm(&ctx, 7);
-        let weights = Weights::random(7).with_f16(true);
-        // SVD_BENCH_FULL_LATENT picks a smaller latent side for slow adapters
+    if full_cases {
+        let weights = Weights::random(7).with_f16(ctx.gpu.info.f16);
         let side = env_usize("SVD_BENCH_FULL_LATENT", 32);
-        let unet = unet_case(&ctx, "full", &full, &weights, (1, 2, side, side), 1);
-        println!(
-            "svd unet full / gemm gflops ratio={:.2} (goal >= 0.5)",
-            unet / gemm
+        let ratio = unet_case(ctx, "full", &full, &weights, (1, 2, side, side), (1, gemm)) / gemm;
+        println!("svd unet full / gemm gflops ratio={ratio:.2} (goal >= 0.5)");
+    }
+}
+
+/// FLOPs of the VAE's convolutions, linear layers and attention products.
+struct VaeFlops {
+    total: f64,
+}
+
+impl VaeFlops {
+    fn conv(&mut self, n: usize, cin: usize, cout: usize, taps: usize, h: usize, w: usize) {
+        self.total += 2.0 * (n * cin * cout * taps * h * w) as f64;
+    }
+
+    fn resnet(&mut self, n: usize, cin: usize, cout: usize, h: usize, w: usize) {
+        self.conv(n, cin, cout, 9, h, w);
+        self.conv(n, cout, cout, 9, h, w);
+        if cin != cout {
+            self.conv(n, cin, cout, 1, h, w);
+        }
+    }
+
+    /// SpatioTemporalResBlock: the 2-D block and two (3, 1, 1) convs.
+    fn st_resnet(&mut self, n: usize, cin: usize, cout: usize, h: usize, w: usize) {
+        self.resnet(n, cin, cout, h, w);
+        self.conv(n, cout, cout, 3, h, w);
+        self.conv(n, cout, cout, 3, h, w);
+    }
+
+    fn attention(&mut self, n: usize, c: usize, h: usize, w: usize) {
+        let l = h * w;
+        self.total += 2.0 * (4 * n * l * c * c) as f64 + 4.0 * (n * l * l * c) as f64;
+    }
+}
+
+fn encode_flops(c: &AutoencoderKLTemporalDecoderConfig, n: usize, h: usize, w: usize) -> f64 {
+    let bc = &c.block_out_channels;
+    let mut f = VaeFlops { total: 0.0 };
+    let (mut h, mut w) = (h, w);
+    f.conv(n, c.in_channels, bc[0], 9, h, w);
+    let mut prev = bc[0];
+    for (i, &out) in bc.iter().enumerate() {
+        for j in 0..c.layers_per_block {
+            f.resnet(n, if j == 0 { prev } else { out }, out, h, w);
+        }
+        if i + 1 < bc.len() {
+            (h, w) = ((h - 2) / 2 + 1, (w - 2) / 2 + 1);
+            f.conv(n, out, out, 9, h, w);
+        }
+        prev = out;
+    }
+    f.resnet(n, prev, prev, h, w);
+    f.attention(n, prev, h, w);
+    f.resnet(n, prev, prev, h, w);
+    f.conv(n, prev, 2 * c.latent_channels, 9, h, w);
+    f.conv(n, 2 * c.latent_channels, 2 * c.latent_channels, 1, h, w);
+    f.total
+}
+
+fn decode_flops(c: &AutoencoderKLTemporalDecoderConfig, n: usize, h: usize, w: usize) -> f64 {
+    let bc = &c.block_out_channels;
+    let last = *bc.last().unwrap();
+    let mut f = VaeFlops { total: 0.0 };
+    let (mut h, mut w) = (h, w);
+    f.conv(n, c.latent_channels, last, 9, h, w);
+    f.st_resnet(n, last, last, h, w);
+    if c.layers_per_block > 1 {
+        f.attention(n, last, h, w);
+        f.st_resnet(n, last, last, h, w);
+    }
+    let mut prev = last;
+    for (i, &out) in bc.iter().rev().enumerate() {
+        for j in 0..=c.layers_per_block {
+            f.st_resnet(n, if j == 0 { prev } else { out }, out, h, w);
+        }
+        if i + 1 < bc.len() {
+            (h, w) = (2 * h, 2 * w);
+            f.conv(n, out, out, 9, h, w);
+        }
+        prev = out;
+    }
+    f.conv(n, bc[0], c.out_channels, 9, h, w);
+    f.conv(n, c.out_channels, c.out_channels, 3, h, w);
+    f.total
+}
+
+fn vae_case(
+    ctx: &Ctx,
+    name: &str,
+    config: &AutoencoderKLTemporalDecoderConfig,
+    size: usize,
+    (runs, gemm): (usize, f64),
+) {
+    let f16 = name == "full" && ctx.gpu.info.f16;
+    let weights = Weights::random(16).with_f16(f16);
+    let vae = AutoencoderKLTemporalDecoder::new(ctx, config, &weights).expect("VAE");
+    let s = config.downscale();
+    let (h, w) = (size, size);
+    // images in [-1, 1], as the pipeline feeds the encoder
+    let pixels: Vec<f32> = values(FRAMES * 3 * h * w, 1)
+        .iter()
+        .map(|v| 2.0 * v)
+        .collect();
+    let x = ctx.from_slice(&pixels, &[FRAMES, 3, h, w]).unwrap();
+    let latents: Vec<f32> = values(FRAMES * 4 * (h / s) * (w / s), 2)
+        .iter()
+        .map(|v| 2.0 * v)
+        .collect();
+    let z = ctx
+        .from_slice(&latents, &[FRAMES, 4, h / s, w / s])
+        .unwrap();
+    let line = |case: &str, flops: f64, t: Timing| {
+        report(
+            &format!("vae {name} {case} {FRAMES}x3x{h}x{w}"),
+            flops,
+            &t,
+            gemm,
+            "",
         );
-    } else {
-        eprintln!("svd unet full: skipped (SVD_BENCH_FULL=1 runs it; minutes on lavapipe)");
+    };
+    let enc = encode_flops(config, FRAMES, h, w);
+    let dec = decode_flops(config, FRAMES, h / s, w / s);
+    {
+        let _ng = ctx.no_grad();
+        line(
+            "encode",
+            enc,
+            time(ctx, runs, &|| vae.encode(ctx, &x).unwrap().mean),
+        );
+        line(
+            "decode",
+            dec,
+            time(ctx, runs, &|| vae.decode(ctx, &z, FRAMES).unwrap()),
+        );
+    }
+    let grad = || {
+        let xg = x.with_grad();
+        let post = vae.encode_checkpointed(ctx, &xg, 1).unwrap();
+        let g = ctx.backward(&ctx.sum_all(&post.mean).unwrap()).unwrap();
+        g.get(&xg).expect("input gradient").clone()
+    };
+    // forward, recomputed forward, and a backward of about twice the forward
+    line("encode_grad_chunk1", 4.0 * enc, time(ctx, runs, &grad));
+}
+
+/// vae/config.json of stabilityai/stable-video-diffusion-img2vid[-xt]
+/// (../shared/reference/svd/configs_img2vid_xt.json).
+fn vae_published() -> AutoencoderKLTemporalDecoderConfig {
+    AutoencoderKLTemporalDecoderConfig::from_json(
+        r#"{"_class_name": "AutoencoderKLTemporalDecoder", "block_out_channels": [128, 256, 512, 512],
+            "down_block_types": ["DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D",
+            "DownEncoderBlock2D"], "force_upcast": true, "in_channels": 3, "latent_channels": 4,
+            "layers_per_block": 2, "out_channels": 3, "sample_size": 768, "scaling_factor": 0.18215}"#,
+    )
+    .unwrap()
+}
+
+fn vae_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
+    let tiny_text = include_str!("../tests/fixtures/svd/vae/config.json");
+    let tiny = AutoencoderKLTemporalDecoderConfig::from_json(tiny_text).unwrap();
+    vae_case(ctx, "tiny", &tiny, 64, (runs, gemm));
+    if full_cases {
+        let size = env_usize("SVD_BENCH_VAE_SIZE", 256);
+        vae_case(ctx, "full", &vae_published(), size, (1, gemm));
+    }
+}
+
+/// FLOPs of one CLIP vision call on B images: the patch conv, per layer the q/k/v/out
+/// projections, both attention products over all tokens and the MLP, and the projection of
+/// the class token.
+fn clip_flops(c: &ClipVisionConfig, b: usize) -> f64 {
+    let (d, t) = (c.hidden_size as f64, c.tokens() as f64);
+    let patches = t - 1.0;
+    let patch = 2.0 * patches * d * (c.num_channels * c.patch_size * c.patch_size) as f64;
+    let layer = 2.0 * t * d * d * 4.0
+        + 2.0 * 2.0 * t * t * d
+        + 2.0 * 2.0 * t * d * c.intermediate_size as f64;
+    let proj = 2.0 * d * c.projection_dim as f64;
+    b as f64 * (patch + c.num_hidden_layers as f64 * layer + proj)
+}
+
+fn clip_case(
+    ctx: &Ctx,
+    name: &str,
+    config: &ClipVisionConfig,
+    weights: &Weights,
+    runs: usize,
+    gemm: f64,
+) {
+    ctx.trim_pool();
+    let t = Instant::now();
+    let model = ClipVisionModel::new(ctx, config, weights).expect("builds");
+    ctx.sync();
+    let load_s = t.elapsed().as_secs_f64();
+    let (b, s) = (1, config.image_size);
+    let x = ctx
+        .from_slice(&values(b * 3 * s * s, 3), &[b, 3, s, s])
+        .unwrap();
+    let _ng = ctx.no_grad();
+    let timing = time(ctx, runs, &|| model.forward(ctx, &x).unwrap());
+    report(
+        &format!(
+            "clip {name} b={b} {s}x{s} w={}",
+            if weights.f16 { "F16" } else { "F32" }
+        ),
+        clip_flops(config, b),
+        &timing,
+        gemm,
+        &format!(" load_s={load_s:.1}"),
+    );
+}
+
+/// image_encoder/config.json of stabilityai/stable-video-diffusion-img2vid[-xt]
+/// (../shared/reference/svd/configs_img2vid_xt.json): OpenCLIP ViT-H/14.
+fn clip_published() -> ClipVisionConfig {
+    ClipVisionConfig::from_json(
+        r#"{"architectures": ["CLIPVisionModelWithProjection"], "hidden_act": "gelu",
+            "hidden_size": 1280, "image_size": 224, "intermediate_size": 5120,
+            "layer_norm_eps": 1e-05, "model_type": "clip_vision_model", "num_attention_heads": 16,
+            "num_channels": 3, "num_hidden_layers": 32, "patch_size": 14, "projection_dim": 1024}"#,
+    )
+    .unwrap()
+}
+
+fn clip_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
+    let tiny_text = include_str!("../tests/fixtures/svd/clip/config.json");
+    let tiny = ClipVisionConfig::from_json(tiny_text).unwrap();
+    clip_case(ctx, "tiny", &tiny, &Weights::random(5), runs, gemm);
+    if full_cases {
+        let weights = Weights::random(6).with_f16(ctx.gpu.info.f16);
+        clip_case(ctx, "full", &clip_published(), &weights, 1, gemm);
+    }
+}
+
+fn main() {
+    let gpu = Arc::new(gsd::gpu::Gpu::new(None).expect("a wgpu adapter"));
+    eprintln!("adapter: {} (f16: {})", gpu.info.name, gpu.info.f16);
+    let ctx = Ctx::new(gpu);
+    let runs = env_usize("SVD_BENCH_RUNS", 3);
+    let full_cases = std::env::var("SVD_BENCH_FULL").is_ok_and(|v| v == "1");
+    let only = std::env::var("SVD_BENCH_ONLY").unwrap_or_default();
+    let wanted = |net: &str| only.is_empty() || only == net;
+    let gemm = large_gemm(&ctx, 7);
+    if wanted("unet") {
+        unet_cases(&ctx, runs, gemm, full_cases);
+    }
+    if wanted("vae") {
+        vae_cases(&ctx, runs, gemm, full_cases);
+    }
+    if wanted("clip") {
+        clip_cases(&ctx, runs, gemm, full_cases);
+    }
+    if !full_cases {
+        eprintln!("svd full-size cases: skipped (SVD_BENCH_FULL=1 runs them; minutes on lavapipe)");
     }
 }
