@@ -190,7 +190,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub config: Option<String>,
     /// Prior: none = the best prior-free combination (DropGaussian + opacity decay, and for
-    /// LLFF no opacity reset: the dataset's `_fewshot` preset); gsd = guidance score distillation (not implemented yet).
+    /// LLFF no opacity reset: the dataset's `_fewshot` preset); gsd = guidance score
+    /// distillation from Stable Video Diffusion (the dataset's `_gsd` preset: `_fewshot`
+    /// plus the prior from step 3000).
     #[arg(long, value_enum, default_value_t = Prior::None)]
     pub prior: Prior,
     /// Monocular depth maps for the depth loss (paper Eq. 13-14): a folder with one STEM.npy
@@ -222,6 +224,27 @@ pub struct TrainArgs {
     /// No progress lines.
     #[arg(long)]
     pub quiet: bool,
+    /// The GSD prior's networks: real (the checkpoints of --svd/--dino/--dpt) or tiny
+    /// (seeded tiny random networks in memory, for tests and CI; no files).
+    #[arg(long, value_enum)]
+    pub backend: Option<GsdBackend>,
+    /// The SVD pipeline: a diffusers folder or a Hub id in the Hugging Face cache (default
+    /// stabilityai/stable-video-diffusion-img2vid).
+    #[arg(long, value_name = "DIR|ID")]
+    pub svd: Option<String>,
+    /// The DINO of the semantic guidance (default facebook/dino-vits16).
+    #[arg(long, value_name = "DIR|ID")]
+    pub dino: Option<String>,
+    /// The DPT of the warped-depth guidance (default Intel/dpt-hybrid-midas).
+    #[arg(long, value_name = "DIR|ID")]
+    pub dpt: Option<String>,
+}
+
+/// Where the GSD prior's networks come from.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GsdBackend {
+    Real,
+    Tiny,
 }
 
 /// Which prior guides the unseen views.

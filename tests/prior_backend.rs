@@ -3,7 +3,7 @@
 //! looked; the tiny networks written in the real folder layout load through the real path
 //! into the same networks.
 
-mod nn_common;
+mod common;
 
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::backend::{write_tiny, Backend, GsdNets};
@@ -20,7 +20,7 @@ fn tmp(name: &str) -> PathBuf {
 
 fn input(ctx: &Ctx, shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
     let n = shape.iter().product();
-    let v: Vec<f32> = nn_common::rand(n, seed, lo, hi)
+    let v: Vec<f32> = common::nn::rand(n, seed, lo, hi)
         .iter()
         .map(|&x| x as f32)
         .collect();
@@ -80,7 +80,7 @@ fn std_dev(v: &[f32]) -> f64 {
 
 #[test]
 fn tiny_backend_is_seeded_and_keeps_activations_at_unit_scale() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let a = probe(&ctx, &GsdNets::tiny(&ctx, 7).unwrap());
     let b = probe(&ctx, &GsdNets::tiny(&ctx, 7).unwrap());
     let c = probe(&ctx, &GsdNets::tiny(&ctx, 8).unwrap());
@@ -105,7 +105,7 @@ fn tiny_backend_is_seeded_and_keeps_activations_at_unit_scale() {
 fn check_names_the_missing_model_and_where_it_looked() {
     let cache = tmp("cache");
     let nets = tmp("nets");
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let Backend::Real { svd, dino, dpt } = write_tiny(&ctx, 3, &nets).unwrap() else {
         panic!("write_tiny gives a real backend");
     };
@@ -198,7 +198,7 @@ fn check_names_the_missing_model_and_where_it_looked() {
 
 #[test]
 fn tiny_folders_load_into_the_same_networks() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let dir = tmp("load");
     let b = write_tiny(&ctx, 11, &dir).unwrap();
     GsdNets::check_in(&b, None).unwrap();

@@ -5,7 +5,7 @@
 //! renderer for the whole way back into the Gaussians.
 
 mod common;
-mod nn_common;
+mod common;
 
 use common::{rel_err, to_f64};
 use gsd::gpu::Gpu;
@@ -124,7 +124,7 @@ fn prior_size_and_camera() {
 
 #[test]
 fn frames_tensor_is_each_frames_rgb() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let (s, vj, vk) = scene(2, 30);
     let gs = GpuSplats::upload(gpu, &s).unwrap();
@@ -189,7 +189,7 @@ fn check_warps(gpu: &Gpu, r: &TrajectoryRender, t: &gsd::prior::gsd_render::Warp
 
 #[test]
 fn warped_targets_recover_the_rendered_depth() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let (s, vj, vk) = scene(3, 40);
     let gs = GpuSplats::upload(gpu, &s).unwrap();
@@ -242,7 +242,7 @@ fn warped_targets_recover_the_rendered_depth() {
 
 #[test]
 fn warped_targets_match_the_host_alignment_and_warp() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let (s, vj, vk) = scene(4, 40);
     let gs = GpuSplats::upload(gpu, &s).unwrap();
@@ -437,7 +437,7 @@ fn compare(
 
 #[test]
 fn depth_loss_matches_f64_and_finite_differences() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let n = 24;
     let (s, vj, vk) = scene(5, n);
@@ -470,7 +470,8 @@ fn depth_loss_matches_f64_and_finite_differences() {
         })
         .collect();
     let f64_cfg = DepthLossConfig {
-        space: DepthSpace::Normalised { alpha_min: 0.5 },
+        space: DepthSpace::Normalised,
+        alpha_min: 0.5,
         mono: MonoDepth::AsGiven,
         weight: cfg.weight / FRAMES as f32,
     };
@@ -521,7 +522,7 @@ fn depth_loss_matches_f64_and_finite_differences() {
 
 #[test]
 fn backward_matches_finite_differences_of_the_frames() {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let n = 24;
     let (s, vj, vk) = scene(6, n);
@@ -536,7 +537,7 @@ fn backward_matches_finite_differences_of_the_frames() {
     let r = g.render(gpu, &rast, &gs, &cams, &settings).unwrap();
     let (w, h) = (PRIOR.0 as usize, PRIOR.1 as usize);
     let px = w * h;
-    let gv = nn_common::rand(FRAMES * 3 * px, 17, -1.0, 1.0);
+    let gv = common::nn::rand(FRAMES * 3 * px, 17, -1.0, 1.0);
     let gt = ctx
         .from_slice(
             &gv.iter().map(|&v| v as f32).collect::<Vec<_>>(),

@@ -4,7 +4,7 @@
 //! energy, each ablation switch against what it names, and the frames gradient against
 //! finite differences of the encoder.
 
-mod nn_common;
+mod common;
 
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::backend::GsdNets;
@@ -32,13 +32,13 @@ fn host(ctx: &Ctx, t: &Tensor) -> Vec<f64> {
 
 fn rand_t(ctx: &Ctx, shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
     let n = shape.iter().product();
-    upload(ctx, &nn_common::rand(n, seed, lo, hi), shape)
+    upload(ctx, &common::nn::rand(n, seed, lo, hi), shape)
 }
 
 /// Standard-normal-ish noise (sum of uniforms, unit variance).
 fn noise(ctx: &Ctx, shape: &[usize], seed: u64) -> Tensor {
     let n: usize = shape.iter().product();
-    let u = nn_common::rand(3 * n, seed, -1.0, 1.0);
+    let u = common::nn::rand(3 * n, seed, -1.0, 1.0);
     let v: Vec<f64> = u.chunks(3).map(|c| c.iter().sum::<f64>()).collect();
     upload(ctx, &v, shape)
 }
@@ -64,7 +64,7 @@ struct Scene {
 }
 
 fn scene() -> Scene {
-    let ctx = nn_common::ctx();
+    let ctx = common::ctx();
     let nets = GsdNets::tiny(&ctx, 5).unwrap();
     let frames = rand_t(&ctx, &[F, 3, H, W], 1, 0.15, 0.85);
     let y_j = rand_t(&ctx, &[1, 3, H, W], 2, 0.1, 0.9);
@@ -72,7 +72,7 @@ fn scene() -> Scene {
     let aug = noise(&ctx, &[1, 3, H, W], 4);
     let depth = rand_t(&ctx, &[F, H, W], 5, 0.5, 3.0);
     // a warp mask with holes
-    let m: Vec<f64> = nn_common::rand(F * H * W, 6, 0.0, 1.0)
+    let m: Vec<f64> = common::nn::rand(F * H * W, 6, 0.0, 1.0)
         .iter()
         .map(|&u| if u < 0.2 { 0.0 } else { 1.0 })
         .collect();
@@ -329,7 +329,7 @@ fn check_guidance_gradient(path: GuidancePath, semantic: Semantic, depth_guidanc
     )
     .unwrap();
     let n = F * 4 * (H / 2) * (W / 2);
-    let delta = nn_common::rand(n, 9, -1.0, 1.0);
+    let delta = common::nn::rand(n, 9, -1.0, 1.0);
     let analytic = dot(&host(ctx, &g), &delta);
     let e_of = |sign: f64, h: f64| -> f64 {
         let _ng = ctx.no_grad();
@@ -508,7 +508,7 @@ fn frames_gradient_is_the_encoder_vjp_of_the_latent_gradient() {
     assert_eq!(out.x0_frames.as_ref().unwrap().shape(), [F, 3, H, W]);
     let g = host(ctx, &out.grad_z0);
     let n = F * 3 * H * W;
-    let delta = nn_common::rand(n, 10, -1.0, 1.0);
+    let delta = common::nn::rand(n, 10, -1.0, 1.0);
     let analytic = dot(&host(ctx, &out.grad_frames), &delta);
     let f0 = host(ctx, &sc.frames);
     let proj = |sign: f64, h: f64| -> f64 {

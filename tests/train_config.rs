@@ -20,7 +20,9 @@ fn every_preset_parses_and_validates() {
     for (name, _) in PRESETS {
         let c = TrainConfig::preset(name).unwrap_or_else(|e| panic!("{name}: {e:#}"));
         c.validate().unwrap();
-        assert_eq!(c.dataset, name.trim_end_matches("_fewshot"));
+        let dataset = name.trim_end_matches("_fewshot").trim_end_matches("_gsd");
+        assert_eq!(c.dataset, dataset);
+        assert_eq!(c.gsd.enabled, name.ends_with("_gsd"), "{name}");
         assert!(!c.method.is_empty());
     }
     let llff = TrainConfig::preset("llff").unwrap();
@@ -122,13 +124,40 @@ fn prior_none_selects_the_fewshot_presets() {
     // datasets without a few-shot preset keep their own
     assert_eq!(prior_preset("blender", Prior::None).unwrap(), "blender");
     assert_eq!(prior_preset("synthetic", Prior::None).unwrap(), "synthetic");
-    let e = format!("{:#}", prior_preset("llff", Prior::Gsd).unwrap_err());
-    assert!(e.contains("neural backend"), "{e}");
-    let a = train_args(&["--scene", "synthetic", "--prior", "gsd"]);
-    let e = format!("{:#}", gsd::cli::commands_train_config(&a).unwrap_err());
-    assert!(e.contains("not implemented"), "{e}");
-    let a = train_args(&["--config", "llff", "--prior", "gsd"]);
-    assert!(gsd::cli::commands_train_config(&a).is_err());
+    // --prior gsd: the dataset's _gsd preset (the _fewshot one plus the prior), or GSD on
+    // the given --config
+    assert_eq!(prior_preset("llff", Prior::Gsd).unwrap(), "llff_gsd");
+    let e = format!("{:#}", prior_preset("blender", Prior::Gsd).unwrap_err());
+    assert!(e.contains("no GSD preset") && e.contains("llff_gsd"), "{e}");
+    let a = train_args(&[
+        "--scene",
+        "synthetic",
+        "--prior",
+        "gsd",
+        "--backend",
+        "tiny",
+    ]);
+    let c = gsd::cli::commands_train_config(&a).unwrap();
+    assert!(c.gsd.enabled && c.gsd.backend == "tiny");
+    let a = train_args(&["--config", "llff", "--prior", "gsd", "--svd", "/x/svd"]);
+    let c = gsd::cli::commands_train_config(&a).unwrap();
+    assert!(c.gsd.enabled && c.gsd.svd == "/x/svd" && c.gsd.backend == "real");
+    let base = TrainConfig::preset("llff_fewshot").unwrap();
+    let gsd = TrainConfig::preset("llff_gsd").unwrap();
+    assert_eq!((gsd.gsd.from_step, gsd.iters), (3000, 10_000));
+    assert_eq!(
+        TrainConfig {
+            gsd: base.gsd.clone(),
+            method: base.method.clone(),
+            ..gsd
+        },
+        base,
+        "llff_gsd is llff_fewshot plus the gsd section"
+    );
+    let mut late = TrainConfig::preset("synthetic_gsd").unwrap();
+    late.gsd.from_step = late.iters + 1;
+    let e = format!("{:#}", late.validate().unwrap_err());
+    assert!(e.contains("gsd.from_step"), "{e}");
     // --config still picks any preset, --set still overrides
     let a = train_args(&["--config", "llff_fewshot", "--set", "drop.rate=0.3"]);
     let c = gsd::cli::commands_train_config(&a).unwrap();
@@ -353,10 +382,39 @@ const RANGES: &[(&str, &str, &str, &str)] = &[
     ("binocular.max_shift", "0", "> 0", "0.1"),
     ("binocular.from_step", "10001", "in [0, 10000]", "2000"),
     ("binocular.alpha_min", "-0.1", "in [0, 1)", "0.3"),
+    ("gsd.from_step", "-1", "u32", "2000"),
+    ("gsd.every", "0", "> 0", "2"),
+    ("gsd.long_side", "2", "in [4, 4096]", "256"),
+    ("gsd.depth_weight", "-1", "≥ 0", "0.1"),
+    ("gsd.alpha_min", "1", "in [0, 1)", "0.3"),
+    ("gsd.preview_every", "-1", "u32", "0"),
+    ("gsd.frames", "1", "≥ 2", "8"),
+    ("gsd.second_frame", "1", "≥ 2", "4"),
+    ("gsd.update.weight", "-1", "≥ 0", "0.5"),
+    ("gsd.update.tau", "0", "> 0", "20"),
+    ("gsd.update.inversion_steps", "0", "> 0", "2"),
+    ("gsd.update.t_min", "1000", "in [0, 999]", "100"),
+    ("gsd.update.t_max", "1000", "in [0, 999]", "600"),
+    ("gsd.update.rho", "-1", "≥ 0", "0.5"),
+    ("gsd.update.eta_semantic", "-1", "≥ 0", "2"),
+    ("gsd.update.eta_depth", "-1", "≥ 0", "2"),
+    ("gsd.update.min_guidance_scale", "-1", "≥ 0", "1"),
+    ("gsd.update.max_guidance_scale", "-1", "≥ 0", "2"),
+    ("gsd.update.fps", "0", "> 0", "6"),
+    ("gsd.update.motion_bucket_id", "-1", "u32", "100"),
+    ("gsd.update.noise_aug_strength", "-1", "≥ 0", "0.1"),
+    ("gsd.update.encode_chunk", "0", "> 0", "2"),
+    ("gsd.update.decode_chunk", "0", "> 0", "7"),
 ];
 
 /// Optional numeric settings (null by default, so invisible to the walk below).
-const OPTIONAL_NUMERIC: [&str; 3] = ["resolution", "densify.until", "drop.ramp_until"];
+const OPTIONAL_NUMERIC: [&str; 5] = [
+    "resolution",
+    "densify.until",
+    "drop.ramp_until",
+    "gsd.frames",
+    "gsd.second_frame",
+];
 
 fn numeric_keys(v: &serde_json::Value, prefix: &str, out: &mut Vec<String>) {
     match v {

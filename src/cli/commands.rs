@@ -1,6 +1,6 @@
 //! The `train`, `export`, `eval`, `info --scene` and `render --run` commands.
 
-use super::{EvalArgs, ExportArgs, InfoArgs, Prior, RenderArgs, TrainArgs};
+use super::{EvalArgs, ExportArgs, GsdBackend, InfoArgs, Prior, RenderArgs, TrainArgs};
 use crate::eval;
 use crate::gpu::Gpu;
 use crate::render::path;
@@ -37,19 +37,18 @@ pub const MONO_DEPTH_WEIGHT: f32 = 0.05;
 /// The preset `gsd train --prior` selects for a dataset: `DATASET_fewshot` for none (the
 /// dataset's own preset where there is no few-shot one, e.g. blender).
 pub fn prior_preset(dataset: &str, prior: Prior) -> Result<String> {
+    let with = |suffix: &str| {
+        let name = format!("{dataset}_{suffix}");
+        PRESETS.iter().any(|(n, _)| *n == name).then_some(name)
+    };
     match prior {
-        Prior::Gsd => bail!(
-            "--prior gsd: the GSD prior (guidance score distillation from a diffusion model) \
-             needs the neural backend, which is not implemented yet; use --prior none"
-        ),
-        Prior::None => {
-            let fewshot = format!("{dataset}_fewshot");
-            Ok(if PRESETS.iter().any(|(n, _)| *n == fewshot) {
-                fewshot
-            } else {
-                dataset.to_string()
-            })
-        }
+        Prior::Gsd => with("gsd").with_context(|| {
+            format!(
+                "--prior gsd: no GSD preset for dataset {dataset:?} (there are llff_gsd, \
+                 dtu_gsd, mip360_gsd, synthetic_gsd); give --config with gsd.enabled = true"
+            )
+        }),
+        Prior::None => Ok(with("fewshot").unwrap_or_else(|| dataset.to_string())),
     }
 }
 
@@ -57,13 +56,28 @@ pub fn prior_preset(dataset: &str, prior: Prior) -> Result<String> {
 /// single-value flags.
 pub fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
     let name = match &a.config {
-        Some(c) => {
-            prior_preset("", a.prior)?; // --prior gsd fails whatever the config
-            c.clone()
-        }
+        Some(c) => c.clone(),
         None => prior_preset(dataset_preset(&a.scene)?, a.prior)?,
     };
     let mut cfg = TrainConfig::preset(&name)?;
+    if a.prior == Prior::Gsd {
+        cfg.gsd.enabled = true;
+    }
+    if let Some(b) = a.backend {
+        cfg.gsd.backend = match b {
+            GsdBackend::Real => "real".into(),
+            GsdBackend::Tiny => "tiny".into(),
+        };
+    }
+    for (slot, v) in [
+        (&mut cfg.gsd.svd, &a.svd),
+        (&mut cfg.gsd.dino, &a.dino),
+        (&mut cfg.gsd.dpt, &a.dpt),
+    ] {
+        if let Some(v) = v {
+            *slot = v.clone();
+        }
+    }
     if let Some(dir) = &a.mono_depth {
         use_mono_depth(&mut cfg, dir, &name);
     }
@@ -459,37 +473,9 @@ pub(crate) fn write_video(
         return Ok(format!("video {}", mp4.display()));
     }
     let gif = mp4.with_extension("gif");
-    write_gif(&gif, images, w, h, fps)?;
+    crate::render::animation::write_gif(&gif, images, w, h, fps)?;
     Ok(format!(
         "animation {} (ffmpeg not found for MP4)",
         gif.display()
     ))
-}
-
-fn write_gif(path: &Path, images: &[Vec<f32>], w: u32, h: u32, fps: u32) -> Result<()> {
-    use image::codecs::gif::{GifEncoder, Repeat};
-    let file =
-        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
-    enc.set_repeat(Repeat::Infinite)
-        .with_context(|| format!("writing {}", path.display()))?;
-    for img in images {
-        let rgba: Vec<u8> = img
-            .chunks_exact(4)
-            .flat_map(|p| {
-                let c = |v: f32| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
-                [c(p[0]), c(p[1]), c(p[2]), 255]
-            })
-            .collect();
-        let buf = image::RgbaImage::from_raw(w, h, rgba).context("frame size")?;
-        let frame = image::Frame::from_parts(
-            buf,
-            0,
-            0,
-            image::Delay::from_numer_denom_ms(1000, fps.max(1)),
-        );
-        enc.encode_frame(frame)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
 }

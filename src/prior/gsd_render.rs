@@ -48,8 +48,15 @@ pub fn shader_source() -> (&'static str, String) {
 /// SVD VAE downsamples by 8 and the UNet by another 8. A `long_side` that is not a multiple of
 /// 64 ends up rounded the same way. LLFF at 504×378 with 512 gives 512×384.
 pub fn prior_size(width: u32, height: u32, long_side: u32) -> (u32, u32) {
+    prior_size_in(width, height, long_side, 64)
+}
+
+/// [`prior_size`] for networks whose sides must be multiples of `multiple` (the tiny
+/// backend's is 4).
+pub fn prior_size_in(width: u32, height: u32, long_side: u32, multiple: u32) -> (u32, u32) {
+    let m = multiple.max(1) as f64;
     let scale = long_side as f64 / width.max(height).max(1) as f64;
-    let round = |x: u32| (((x as f64 * scale) / 64.0).round() as u32).max(1) * 64;
+    let round = |x: u32| (((x as f64 * scale) / m).round() as u32).max(1) * multiple.max(1);
     (round(width), round(height))
 }
 
@@ -445,9 +452,8 @@ impl GsdRender {
             r.frames.len()
         );
         let loss_cfg = DepthLossConfig {
-            space: DepthSpace::Normalised {
-                alpha_min: cfg.alpha_min,
-            },
+            space: DepthSpace::Normalised,
+            alpha_min: cfg.alpha_min,
             mono: MonoDepth::AsGiven,
             weight: cfg.weight / r.frames.len() as f32,
         };

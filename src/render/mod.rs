@@ -1,5 +1,6 @@
 //! The differentiable tile rasterizer: projection, sorting, compositing and their backward.
 
+pub mod animation;
 pub mod camera;
 pub mod image;
 pub mod path;

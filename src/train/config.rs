@@ -15,7 +15,8 @@ use std::path::Path;
 /// size pruning that follows the step-3000 reset deletes a third of the Gaussians (those wider
 /// than 0.1·extent, which few-shot models use for the background) and the run never recovers
 /// (test PSNR 20.5 → 5.5 dB at the reset, 16.8 at 10k; 20.9 at 5.5k without the reset).
-pub const PRESETS: [(&str, &str); 8] = [
+/// `DATASET_gsd` (`--prior gsd`) is `DATASET_fewshot` (through `"base"`) plus the GSD prior.
+pub const PRESETS: [(&str, &str); 12] = [
     ("llff", include_str!("../../configs/llff.json")),
     ("mip360", include_str!("../../configs/mip360.json")),
     ("dtu", include_str!("../../configs/dtu.json")),
@@ -33,6 +34,13 @@ pub const PRESETS: [(&str, &str); 8] = [
     ),
     ("blender", include_str!("../../configs/blender.json")),
     ("synthetic", include_str!("../../configs/synthetic.json")),
+    ("llff_gsd", include_str!("../../configs/llff_gsd.json")),
+    ("dtu_gsd", include_str!("../../configs/dtu_gsd.json")),
+    ("mip360_gsd", include_str!("../../configs/mip360_gsd.json")),
+    (
+        "synthetic_gsd",
+        include_str!("../../configs/synthetic_gsd.json"),
+    ),
 ];
 
 /// Every hyper-parameter of a run. Missing keys take the 3DGS defaults; unknown keys are errors
@@ -92,6 +100,8 @@ pub struct TrainConfig {
     pub opacity_decay: OpacityDecayConfig,
     /// Binocular3DGS's binocular consistency loss (off by default).
     pub binocular: BinocularConfig,
+    /// The GSD prior (off by default; the `*_gsd` presets turn it on).
+    pub gsd: super::gsd::GsdConfig,
 }
 
 /// The depth correlation loss (paper Eq. 13-14; [`crate::loss::depth`]):
@@ -300,6 +310,7 @@ impl Default for TrainConfig {
             drop: DropConfig::default(),
             opacity_decay: OpacityDecayConfig::default(),
             binocular: BinocularConfig::default(),
+            gsd: Default::default(),
         }
     }
 }
@@ -407,7 +418,7 @@ impl TrainConfig {
             ));
         }
         if bad.is_empty() {
-            Ok(())
+            self.gsd.validate()
         } else {
             bail!("{}", bad.join("; "))
         }
@@ -481,6 +492,7 @@ impl TrainConfig {
                 ClosedOpen(0.0, 1.0),
             ),
         ];
+        c.extend(self.gsd_ranges());
         for (i, &b) in self.background.iter().enumerate() {
             c.push(Check::new(BACKGROUND_KEYS[i], b, Closed(0.0, 1.0)));
         }
@@ -495,6 +507,67 @@ impl TrainConfig {
         }
         if let Some(r) = self.drop.ramp_until {
             c.push(Check::new("drop.ramp_until", r, Closed(1.0, iters)));
+        }
+        c
+    }
+}
+
+impl TrainConfig {
+    /// The `gsd` section's numeric settings (the level grid has SVD's 1000 steps).
+    fn gsd_ranges(&self) -> Vec<Check> {
+        use Range::*;
+        let (g, u) = (&self.gsd, &self.gsd.update);
+        let f = |x: usize| x as f64;
+        let mut c = vec![
+            // a step of the schedule only when GSD is on (presets without it keep 3000)
+            Check::new(
+                "gsd.from_step",
+                g.from_step,
+                match g.enabled {
+                    true => Closed(0.0, self.iters as f64),
+                    false => AtLeast(0.0),
+                },
+            ),
+            Check::new("gsd.every", g.every, Above(0.0)),
+            Check::new("gsd.long_side", g.long_side, Closed(4.0, 4096.0)),
+            Check::new("gsd.depth_weight", g.depth_weight, AtLeast(0.0)),
+            Check::new("gsd.alpha_min", g.alpha_min, ClosedOpen(0.0, 1.0)),
+            Check::new("gsd.update.weight", u.weight, AtLeast(0.0)),
+            Check::new("gsd.update.tau", f(u.tau), Above(0.0)),
+            Check::new(
+                "gsd.update.inversion_steps",
+                f(u.inversion_steps),
+                Above(0.0),
+            ),
+            Check::new("gsd.update.t_min", f(u.t_min), Closed(0.0, 999.0)),
+            Check::new("gsd.update.t_max", f(u.t_max), Closed(0.0, 999.0)),
+            Check::new("gsd.update.rho", u.rho, AtLeast(0.0)),
+            Check::new("gsd.update.eta_semantic", u.eta_semantic, AtLeast(0.0)),
+            Check::new("gsd.update.eta_depth", u.eta_depth, AtLeast(0.0)),
+            Check::new(
+                "gsd.update.min_guidance_scale",
+                u.min_guidance_scale,
+                AtLeast(0.0),
+            ),
+            Check::new(
+                "gsd.update.max_guidance_scale",
+                u.max_guidance_scale,
+                AtLeast(0.0),
+            ),
+            Check::new("gsd.update.fps", u.fps, Above(0.0)),
+            Check::new(
+                "gsd.update.noise_aug_strength",
+                u.noise_aug_strength,
+                AtLeast(0.0),
+            ),
+            Check::new("gsd.update.encode_chunk", f(u.encode_chunk), Above(0.0)),
+            Check::new("gsd.update.decode_chunk", f(u.decode_chunk), Above(0.0)),
+        ];
+        if let Some(n) = g.frames {
+            c.push(Check::new("gsd.frames", f(n), AtLeast(2.0)));
+        }
+        if let Some(s) = g.second_frame {
+            c.push(Check::new("gsd.second_frame", f(s), AtLeast(2.0)));
         }
         c
     }

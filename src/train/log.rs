@@ -30,6 +30,9 @@ pub struct LogRecord {
     /// DropGaussian's drop probability at this step, when dropping.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub drop_rate: Option<f32>,
+    /// The GSD prior's terms at steps with it on (`loss` includes its λ_depth·L_depth).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gsd: Option<super::gsd::GsdLog>,
     /// Mean PSNR / SSIM over the test views after this step (`test_every`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub test_psnr: Option<f64>,
@@ -101,8 +104,14 @@ pub fn progress_line(r: &LogRecord, total: u32, steps_per_s: f64) -> String {
     let depth = r
         .depth_loss
         .map_or(String::new(), |d| format!(" (depth {d:.4})"));
+    let gsd = r.gsd.as_ref().map_or(String::new(), |g| {
+        format!(
+            " gsd t {} |F_t-F_t-tau| {:.3} views {}-{}",
+            g.t, g.diff_norm, g.pair[0], g.pair[1]
+        )
+    });
     format!(
-        "step {}/{} loss {:.4}{depth} psnr {:.2} gaussians {} {:.1} steps/s ETA {}",
+        "step {}/{} loss {:.4}{depth}{gsd} psnr {:.2} gaussians {} {:.1} steps/s ETA {}",
         r.step,
         total,
         r.loss,

@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod densify;
 pub mod finite;
+pub mod gsd;
 pub mod log;
 pub mod objective;
 pub mod objectives;

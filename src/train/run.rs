@@ -101,6 +101,11 @@ pub struct TrainReport {
 /// plot.svg.
 pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
     let out = &opts.out;
+    if !opts.resume {
+        // a missing network fails here, before the run folder exists
+        opts.config.validate()?;
+        opts.config.gsd.preflight(opts.config.seed)?;
+    }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     if !opts.resume {
         if let Some(p) = checkpoint::latest(out)? {
@@ -144,6 +149,7 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
         }
     };
     attach_mono_depth(&mut trainer, out, opts.resume)?;
+    trainer.set_run_dir(out);
     write_json(&out.join("config.json"), &effective_config(&trainer.cfg))?;
     write_json(&out.join("run.json"), &run)?;
     let log_path = out.join("log.jsonl");

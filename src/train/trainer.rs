@@ -15,6 +15,7 @@ use super::checkpoint::{Checkpoint, RunInfo};
 use super::config::TrainConfig;
 use super::densify::{self, DensifyConfig, DensifyReport};
 use super::finite::FiniteGuard;
+use super::gsd::Gsd;
 use super::log::LogRecord;
 use super::objective::{BySize, MonoMap, Objective, StepCtx, StepInfo};
 use super::objectives::{Binocular, DepthCorrelation, Photometric};
@@ -62,6 +63,30 @@ pub struct Trainer<'g> {
     /// What the last densification did (for progress output), taken by the caller.
     pub last_densify: Option<(u32, DensifyReport)>,
     profiler: Profiler,
+}
+
+/// The objectives after the photometric loss, in the order they act: depth correlation,
+/// binocular consistency, then (when on) the GSD prior, whose networks load here.
+fn objectives(
+    gpu: &Gpu,
+    scene: &Scene,
+    split: &Split,
+    cfg: &TrainConfig,
+) -> Result<Vec<Box<dyn Objective>>> {
+    let mut v: Vec<Box<dyn Objective>> = vec![
+        Box::new(DepthCorrelation::new(gpu, &cfg.depth)),
+        Box::new(Binocular::new(gpu, &cfg.binocular)),
+    ];
+    if cfg.gsd.enabled {
+        v.push(Box::new(Gsd::new(
+            gpu,
+            scene,
+            &split.train,
+            &cfg.gsd,
+            cfg.seed,
+        )?));
+    }
+    Ok(v)
 }
 
 /// Milliseconds per phase summed over steps, when enabled (each phase waits for the GPU).
@@ -176,10 +201,7 @@ impl<'g> Trainer<'g> {
             gpu,
             rast: Rasterizer::new(gpu),
             photometric: Photometric::new(gpu, cfg.ssim_lambda),
-            objectives: vec![
-                Box::new(DepthCorrelation::new(gpu, &cfg.depth)),
-                Box::new(Binocular::new(gpu, &cfg.binocular)),
-            ],
+            objectives: objectives(gpu, &scene, &split, &cfg)?,
             zero_depth: BySize::default(),
             reg: Regularisers::new(gpu),
             finite: FiniteGuard::new(gpu),
@@ -217,6 +239,13 @@ impl<'g> Trainer<'g> {
             add_ms(&mut out, name, ms);
         }
         out
+    }
+
+    /// Tells the objectives where the run folder is (for files they write, e.g. previews).
+    pub fn set_run_dir(&mut self, dir: &std::path::Path) {
+        for o in self.objectives.iter_mut() {
+            o.set_run_dir(dir);
+        }
     }
 
     /// The device the trainer runs on.
@@ -492,6 +521,7 @@ impl<'g> Trainer<'g> {
             depth_loss: None,
             binocular_loss: None,
             drop_rate: None,
+            gsd: None,
             test_psnr: None,
             test_ssim: None,
         })
