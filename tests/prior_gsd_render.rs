@@ -5,7 +5,6 @@
 //! renderer for the whole way back into the Gaussians.
 
 mod common;
-mod common;
 
 use common::{rel_err, to_f64};
 use gsd::gpu::Gpu;
@@ -581,4 +580,80 @@ fn backward_matches_finite_differences_of_the_frames() {
             &into
         )
         .is_err());
+}
+
+/// The whole way back of Eq. 7 on the tiny backend: a fixed gradient G on the clean latent
+/// z₀ = scaling·E(frames(θ)), through the VAE encoder's VJP and the rasterizer backward of
+/// every frame, against central differences of ⟨G, z₀(θ)⟩ with GPU renders and the encoder.
+#[test]
+fn latent_gradient_reaches_the_gaussians_as_finite_differences_say() {
+    use gsd::prior::backend::GsdNets;
+    use gsd::prior::gsd_step::{encode_latents, GsdSettings};
+    let ctx = common::ctx();
+    let gpu = &*ctx.gpu;
+    let nets = GsdNets::tiny(&ctx, 3).unwrap();
+    let settings = GsdSettings::default();
+    let n = 24;
+    let (s, vj, vk) = scene(6, n);
+    let cams = trajectory_cameras(&vj, &vk, FRAMES, 2, (32, 16)).unwrap();
+    let g = GsdRender::new(gpu);
+    let rast = Rasterizer::new(gpu);
+    let rs = RenderSettings::default();
+    let latent = |sp: &Splats, track: bool| {
+        let gs = GpuSplats::upload(gpu, sp).unwrap();
+        let r = g.render(gpu, &rast, &gs, &cams, &rs).unwrap();
+        let frames = g.frames_tensor(&ctx, &r).unwrap();
+        let frames = if track { frames.with_grad() } else { frames };
+        let z = encode_latents(&ctx, &nets, &settings, &frames).unwrap();
+        (gs, r, frames, z)
+    };
+    let _rec = ctx.enable_grad();
+    let (gs, r, frames, z0) = latent(&s, true);
+    let gv: Vec<f32> = common::nn::rand(z0.numel(), 23, -1.0, 1.0)
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    let gz = ctx.from_slice(&gv, z0.shape()).unwrap();
+    let grads = ctx.backward_with(&[(&z0, &gz)]).unwrap();
+    let grad_frames = grads.get(&frames).expect("frames reach z0").clone();
+    let into = GpuGrads::new(gpu, &gs);
+    g.backward(gpu, &ctx, &rast, &gs, &r, Some(&grad_frames), None, &into)
+        .unwrap();
+    let got = into.download(gpu, &gs);
+    let dot = |sp: &Splats| -> f64 {
+        let _off = ctx.no_grad();
+        let (_, _, _, z) = latent(sp, false);
+        ctx.to_vec(&z)
+            .iter()
+            .zip(&gv)
+            .map(|(&a, &b)| a as f64 * b as f64)
+            .sum()
+    };
+    // the mean coordinate and the opacity with the largest gradients
+    let argmax = |v: &[f32]| (0..v.len()).max_by(|&a, &b| v[a].abs().total_cmp(&v[b].abs()));
+    let im = argmax(&got.means).unwrap();
+    let io = argmax(&got.opacities).unwrap();
+    for (name, h, analytic, field) in [
+        ("mean", 5e-3f32, got.means[im] as f64, 0usize),
+        ("opacity", 1e-2, got.opacities[io] as f64, 1),
+    ] {
+        let step = |sign: f32| {
+            let mut q = s.clone();
+            match field {
+                0 => q.means[im] += sign * h,
+                _ => q.opacities[io] += sign * h,
+            }
+            dot(&q)
+        };
+        let fd = (step(1.0) - step(-1.0)) / (2.0 * h as f64);
+        let err = (fd - analytic).abs() / analytic.abs().max(1e-12);
+        assert!(
+            err < 2e-2,
+            "{name}: analytic {analytic} vs finite differences {fd} (rel {err:.2e})"
+        );
+        assert!(
+            analytic.abs() > 1e-6,
+            "{name}: gradient vanishes ({analytic})"
+        );
+    }
 }

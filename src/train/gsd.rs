@@ -285,9 +285,16 @@ impl Gsd {
         }
         let _off = self.ctx.no_grad();
         let (w, h) = self.size;
-        let y = self.picture(scene, j)?;
-        let d = gsd_step::dpt_depth(&self.ctx, &self.nets, &y, h as usize, w as usize)?;
-        let host = self.ctx.to_vec(&d);
+        // the pair's conditioning has it when depth guidance is on
+        let cached = self.conds.get(&self.pair).and_then(|c| c.depth_j.as_ref());
+        let host = match cached {
+            Some(d) => self.ctx.to_vec(d),
+            None => {
+                let y = self.picture(scene, j)?;
+                let d = gsd_step::dpt_depth(&self.ctx, &self.nets, &y, h as usize, w as usize)?;
+                self.ctx.to_vec(&d)
+            }
+        };
         // DPT predicts relative inverse depth
         let m = PriorMono::new(gpu, &host, (w, h), (w, h), true)?;
         self.monos.insert(j, m);

@@ -1,12 +1,16 @@
-//! `cargo bench --bench gsd_render`: the render half of one GSD step (src/prior/gsd_render.rs)
+//! `cargo bench --bench gsd`: one GSD step. The render half (src/prior/gsd_render.rs)
 //! on a random forward-facing scene: the trajectory's forward renders, the frames tensor, the
 //! warped-depth targets, L_depth, and the backward of a frames gradient plus L_depth into the
-//! Gaussians; median of the runs after two warm-ups, one summary line per case.
+//! Gaussians; then the network half (src/prior/gsd_step.rs) on the tiny backend, unguided
+//! (Eq. 6) and guided (Eq. 7–14), as a ratio to the render half of the same process. Median
+//! of the runs after two warm-ups, one summary line per case.
 //! `GSD_BENCH_QUICK=1` runs 3 times; `GSD_BENCH_N` sets the Gaussian count (default 10k).
 
 use gsd::gpu::Gpu;
 use gsd::nn::Ctx;
+use gsd::prior::backend::GsdNets;
 use gsd::prior::gsd_render::{trajectory_cameras, GsdRender, PriorMono, TrajectoryDepthConfig};
+use gsd::prior::gsd_step::{self, GsdSettings, Semantic, StepInputs};
 use gsd::render::raster::{GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
 use gsd::splat::demo::random_scene;
@@ -114,6 +118,73 @@ fn main() {
             median(totals),
             parts.join(", "),
             median(raster_only)
+        );
+    }
+    network_half(&gpu, &ctx, &g, &rast, runs.min(3));
+}
+
+/// The tiny backend's step on 4 frames at 16×16 (F = the tiny UNet's 4), unguided and
+/// guided, against the render half of the same frames.
+fn network_half(gpu: &Gpu, ctx: &Ctx, g: &GsdRender, rast: &Rasterizer, runs: usize) {
+    let nets = GsdNets::tiny(ctx, 1).expect("tiny backend");
+    let (w, h) = (16u32, 16u32);
+    let (splats, vj) = random_scene(7, 2000, w, h);
+    let mut vk = vj;
+    vk.world_to_camera[0][3] = -0.3;
+    let cams = trajectory_cameras(&vj, &vk, FRAMES, 2, (w, h)).unwrap();
+    let gs = GpuSplats::upload(gpu, &splats).unwrap();
+    let settings = RenderSettings::default();
+    let time = |f: &mut dyn FnMut()| -> f64 {
+        let mut v = Vec::new();
+        for i in 0..runs + 1 {
+            let t = Instant::now();
+            f();
+            ctx.sync();
+            if i >= 1 {
+                v.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        median(v)
+    };
+    let render_ms = time(&mut || {
+        let r = g.render(gpu, rast, &gs, &cams, &settings).unwrap();
+        g.frames_tensor(ctx, &r).unwrap();
+    });
+    let r = g.render(gpu, rast, &gs, &cams, &settings).unwrap();
+    let frames = g.frames_tensor(ctx, &r).unwrap();
+    let y = ctx.narrow(&frames, 0, 0, 1).unwrap();
+    let aug = ctx.zeros(y.shape()).unwrap();
+    let depth = ctx
+        .from_slice(&vec![1.0; FRAMES * 256], &[FRAMES, 16, 16])
+        .unwrap();
+    let mask = ctx
+        .from_slice(&vec![1.0; FRAMES * 256], &[FRAMES, 16, 16])
+        .unwrap();
+    for (case, semantic, depth_on) in [
+        ("unguided", Semantic::Off, false),
+        ("guided", Semantic::Dino, true),
+    ] {
+        let s = GsdSettings {
+            semantic,
+            depth_guidance: depth_on,
+            ..Default::default()
+        };
+        let cond = gsd_step::condition(ctx, &nets, &s, &y, &y, &aug).unwrap();
+        let ms = time(&mut || {
+            let inp = StepInputs {
+                frames: &frames,
+                cond: &cond,
+                s: 1,
+                warped: depth_on.then_some((&depth, &mask)),
+                t: 200,
+                start_noise: None,
+                preview: false,
+            };
+            gsd_step::gsd_step(ctx, &nets, &s, &inp).unwrap();
+        });
+        println!(
+            "gsd step tiny {case} {FRAMES} frames {w}x{h}: {ms:.1} ms (median of {runs}; {:.1}x the render half's {render_ms:.1} ms)",
+            ms / render_ms.max(1e-9)
         );
     }
 }
