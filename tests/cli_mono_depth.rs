@@ -115,8 +115,10 @@ fn rendered_views_round_trip_as_mono_depth_and_resume_without_them() {
         e.contains(s(&empty)) && e.contains("synthetic_") && e.contains(".npy"),
         "{e}"
     );
-    let e = stderr_of_failure(&[&train[..], &["--prior", "gsd"]].concat());
-    assert!(e.contains("neural backend"), "{e}");
+    // --prior gsd without its networks fails naming the missing one
+    let e =
+        stderr_of_failure(&[&train[..], &["--prior", "gsd", "--svd", "/nonexistent/svd"]].concat());
+    assert!(e.contains("/nonexistent/svd"), "{e}");
     let _ = std::fs::remove_dir_all(&base);
 }
 
