@@ -1,6 +1,6 @@
 //! max_pool2d against an f64 CPU reference (forward ≤ 1e-6: it only selects values) and its
 //! VJP against central differences; overlapping (3×3 s2, AlexNet), tiling (2×2 s2, VGG) and
-//! padded windows, odd sizes, batch > 1.
+//! padded windows, odd sizes, batch > 1. The phase profiler's accounting (nesting, counts).
 
 mod common;
 
@@ -72,4 +72,32 @@ fn max_pool2d_rejects_bad_windows() {
     assert!(ctx
         .max_pool2d(&ctx.zeros(&[4, 4]).unwrap(), (2, 2), (2, 2), (0, 0))
         .is_err());
+}
+
+/// Nested phases: each phase's time excludes the ones inside it, counts add up, and nothing
+/// is recorded unless profiling was started.
+#[test]
+fn phase_times_exclude_nested_phases() {
+    use std::thread::sleep;
+    use std::time::Duration;
+    let ctx = ctx();
+    let nap = |ms| sleep(Duration::from_millis(ms));
+    ctx.phase("outer", || nap(5));
+    assert!(ctx.take_profile().is_empty());
+    ctx.start_profile();
+    for _ in 0..2 {
+        ctx.phase("outer", || {
+            nap(20);
+            ctx.phase("inner", || nap(60));
+        });
+    }
+    let v = ctx.phase("value", || 7);
+    assert_eq!(v, 7);
+    let p = ctx.take_profile();
+    let names: Vec<(&str, usize)> = p.iter().map(|q| (q.name, q.calls)).collect();
+    assert_eq!(names, [("outer", 2), ("inner", 2), ("value", 1)]);
+    // inner ≥ 2·60 ms; outer ≥ 2·20 ms but well below outer + inner (≥ 160 ms)
+    assert!(p[1].ms >= 120.0, "{p:?}");
+    assert!(p[0].ms >= 40.0 && p[0].ms < 120.0, "{p:?}");
+    assert!(ctx.take_profile().is_empty());
 }

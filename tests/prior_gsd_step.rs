@@ -415,9 +415,34 @@ fn pixel_l1(ctx: &Ctx, frames: &Tensor, frame: usize, y: &Tensor) -> f64 {
 fn full_guidance_runs_each_network_and_sums_the_terms() {
     let sc = scene();
     let s = guided();
+    sc.ctx.start_profile();
     let out = run(&sc, &s, 2, true);
+    let phases = sc.ctx.take_profile();
     let tm = &out.terms;
-    eprintln!("{tm:?}");
+    eprintln!("{tm:?}\n{phases:?}");
+    // the bench's per-phase breakdown counts each network call where it happens, and
+    // profiling (a sync at each phase edge) changes no number
+    let calls: Vec<(&str, usize)> = phases.iter().map(|p| (p.name, p.calls)).collect();
+    let k = s.inversion_steps;
+    assert_eq!(
+        calls,
+        [
+            ("vae_encode", 1),
+            ("inversion", 1),
+            ("unet", k + 3),
+            ("vae_decode", 2),
+            ("dino", 2),
+            ("dpt", 2),
+            ("guidance_backward", 2),
+            ("vae_encode_backward", 1),
+        ]
+    );
+    assert!(phases.iter().all(|p| p.ms >= 0.0));
+    let plain = run(&sc, &s, 2, true);
+    assert_eq!(
+        sc.ctx.to_vec(&plain.grad_frames),
+        sc.ctx.to_vec(&out.grad_frames)
+    );
     // the condition carries y^j's DPT depth for the warp
     let cond = sc.cond(&s);
     let want = {
@@ -428,7 +453,6 @@ fn full_guidance_runs_each_network_and_sums_the_terms() {
     assert_eq!(dj.shape(), [1, H, W]);
     assert_eq!(sc.ctx.to_vec(dj), sc.ctx.to_vec(&want));
     assert!(sc.cond(&unguided()).depth_j.is_none());
-    let k = s.inversion_steps;
     assert_eq!((tm.unet_calls, tm.dino_calls, tm.dpt_calls), (k + 3, 2, 2));
     let (sem, dep) = (tm.semantic.unwrap() as f64, tm.depth.unwrap() as f64);
     let want = s.eta_semantic * sem + s.eta_depth * dep;

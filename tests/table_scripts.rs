@@ -471,7 +471,8 @@ fn preempted_array_task_requeues_and_resumes() {
 }
 
 /// The whole local path on the synthetic scene: 2 methods trained and evaluated 2 at a time,
-/// plus --prior gsd, which fails today and is named in the table with gsd's error.
+/// plus --prior gsd, which fails (its preset starts GSD at step 100, past --iters 20) and is
+/// named in the table with gsd's error.
 #[test]
 fn local_run_on_the_synthetic_scene_ends_with_a_table() {
     let tmp = tempdir("table_e2e");
@@ -536,7 +537,8 @@ fn local_run_on_the_synthetic_scene_ends_with_a_table() {
     assert!(md.contains("Missing runs (1 of 3):"), "{md}");
     assert!(
         md.contains(
-            "- synthetic synthetic 3 views gsd: failed: train exited with status 1: --prior gsd:"
+            "- synthetic synthetic 3 views gsd: failed: train exited with status 1: config \
+             synthetic_gsd: gsd.from_step = 100 is out of range: must be in [0, 20]"
         ),
         "{md}"
     );

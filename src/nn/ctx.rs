@@ -60,6 +60,7 @@ pub struct Ctx {
     cpu_kernels: bool,
     pub(crate) conv_col_bytes: u64,
     dispatches: Cell<u64>,
+    pub(crate) profile: RefCell<Option<super::profile::Profile>>,
     /// Bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
 }
@@ -103,6 +104,7 @@ impl Ctx {
                     .min(gpu.info.max_buffer_size)
             }),
             dispatches: Cell::new(0),
+            profile: RefCell::new(None),
             dummy: gpu.buffer("nn dummy", 16),
             gpu,
         }

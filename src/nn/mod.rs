@@ -42,6 +42,7 @@ pub mod ctx;
 pub mod kernels;
 pub mod ops;
 pub mod pool;
+pub mod profile;
 pub mod safetensors;
 pub mod tensor;
 
@@ -53,4 +54,5 @@ pub use ops::conv::Conv2d;
 pub use ops::elementwise::{BinaryOp, UnaryOp};
 pub use ops::matmul::GemmTile;
 pub use pool::PoolStats;
+pub use profile::PhaseTime;
 pub use tensor::{DType, Tensor};

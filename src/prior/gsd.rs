@@ -100,7 +100,9 @@ pub fn gsd_update(
         t,
         steps: s.inversion_steps,
     };
-    let inv = invert(ctx, &z0, alphas_cumprod, levels, start_noise, predict)?;
+    let inv = ctx.phase("inversion", || {
+        invert(ctx, &z0, alphas_cumprod, levels, start_noise, predict)
+    })?;
     let ab = |i: usize| alphas_cumprod[i] as f64;
     let (f_t, f_prev, energy_t, energy_prev) = match energy.as_mut() {
         None => {

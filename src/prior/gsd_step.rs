@@ -395,13 +395,15 @@ pub fn predict_eps(
     let image = k.frame_latents(ctx, &cond.image_latents, f)?;
     let input = ctx.concat(&[&x, &image], 2)?;
     bump(&calls.unet);
-    let v = nets.svd.unet.forward(
-        ctx,
-        &input,
-        &[c_noise],
-        &cond.image_embeddings,
-        &cond.added_time_ids,
-    )?;
+    let v = ctx.phase("unet", || {
+        nets.svd.unet.forward(
+            ctx,
+            &input,
+            &[c_noise],
+            &cond.image_embeddings,
+            &cond.added_time_ids,
+        )
+    })?;
     let v = k.guide(ctx, &v)?;
     super::schedule::vp_eps(ctx, x_vp, &v, ab)
 }
@@ -438,7 +440,7 @@ pub fn guidance_energy(
         settings.guided(),
         "no guidance term is on (the step is Eq. 6)"
     );
-    let images = decode_latents(ctx, nets, settings, x0)?;
+    let images = ctx.phase("vae_decode", || decode_latents(ctx, nets, settings, x0))?;
     let mut total: Option<Tensor> = None;
     let mut add = |t: Tensor, eta: f64| -> Result<()> {
         let t = ctx.scale(&t, eta as f32)?;
@@ -457,7 +459,7 @@ pub fn guidance_energy(
         let feats = match settings.semantic {
             Semantic::Dino => {
                 bump(&calls.dino);
-                dino_features(ctx, nets, &img)?
+                ctx.phase("dino", || dino_features(ctx, nets, &img))?
             }
             _ => img,
         };
@@ -472,7 +474,7 @@ pub fn guidance_energy(
         };
         let (oh, ow) = (target.shape()[1], target.shape()[2]);
         bump(&calls.dpt);
-        let d = dpt_depth(ctx, nets, &images, oh, ow)?;
+        let d = ctx.phase("dpt", || dpt_depth(ctx, nets, &images, oh, ow))?;
         let mut sum: Option<Tensor> = None;
         for i in 0..d.shape()[0] {
             let pick = |t: &Tensor| ctx.narrow(t, 0, i, 1);
@@ -601,7 +603,9 @@ pub fn gsd_step(
     check_inputs(nets, settings, inp)?;
     let _rec = ctx.enable_grad();
     let frames = inp.frames.detach().with_grad();
-    let z0 = encode_latents(ctx, nets, settings, &frames)?;
+    let z0 = ctx.phase("vae_encode", || {
+        encode_latents(ctx, nets, settings, &frames)
+    })?;
     if let Some(n) = inp.start_noise {
         ensure!(
             n.shape() == z0.shape(),
@@ -647,7 +651,9 @@ pub fn gsd_step(
             None
         },
     )?;
-    let grads = ctx.backward_with(&[(&z0, &update.grad_z0)])?;
+    let grads = ctx.phase("vae_encode_backward", || {
+        ctx.backward_with(&[(&z0, &update.grad_z0)])
+    })?;
     let grad_frames = match grads.get(&frames) {
         Some(g) => g.clone(),
         None => ctx.zeros(frames.shape())?,

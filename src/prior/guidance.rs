@@ -72,7 +72,8 @@ pub fn guidance_gradient(
         e.shape()
     );
     let value = ctx.scalar(&e)?;
-    let grads = ctx.backward(&e)?;
+    // the decoder's and the guidance networks' backward (and the UNet's on that path)
+    let grads = ctx.phase("guidance_backward", || ctx.backward(&e))?;
     let g = match grads.get(&x) {
         Some(g) => g.clone(),
         None => ctx.zeros(x.shape())?,
