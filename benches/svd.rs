@@ -36,6 +36,10 @@ use gsd::nn::{Ctx, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
 
+#[path = "common/svd_plan.rs"]
+mod svd_plan;
+use svd_plan::*;
+
 /// Frames of the VAE cases.
 const FRAMES: usize = 2;
 
@@ -126,181 +130,6 @@ fn large_gemm(ctx: &Ctx, runs: usize) -> f64 {
     gflops
 }
 
-/// FLOPs of one UNet call on [B, F, C, h, w], walking the blocks as the model builds them.
-struct Count {
-    flops: f64,
-    /// batch·frames
-    bf: f64,
-    batch: f64,
-    frames: f64,
-    temb: f64,
-}
-
-impl Count {
-    fn linear(&mut self, rows: f64, n_in: usize, n_out: usize) {
-        self.flops += 2.0 * rows * (n_in * n_out) as f64;
-    }
-
-    fn conv(&mut self, c_in: usize, c_out: usize, k: usize, h: usize, w: usize) {
-        self.flops += 2.0 * self.bf * (h * w * c_in * c_out * k) as f64;
-    }
-
-    fn resnet(&mut self, c_in: usize, c_out: usize, h: usize, w: usize) {
-        self.conv(c_in, c_out, 9, h, w);
-        self.conv(c_out, c_out, 9, h, w);
-        if c_in != c_out {
-            self.conv(c_in, c_out, 1, h, w);
-        }
-        // temporal (3,1,1) convs and both time projections
-        self.conv(c_out, c_out, 3, h, w);
-        self.conv(c_out, c_out, 3, h, w);
-        self.linear(2.0 * self.bf, self.temb as usize, c_out);
-    }
-
-    /// One BasicTransformerBlock's attention + feed-forward over `n` tokens of width `c`,
-    /// self-attention in groups of `len` tokens, cross-attention to one context token of `dc`.
-    fn block(&mut self, n: f64, c: usize, len: f64, dc: usize) {
-        let c2 = (c * c) as f64;
-        self.flops += 2.0 * n * c2 * 4.0 + 4.0 * n * len * c as f64; // attn1
-        self.flops += 2.0 * n * c2 * 2.0 + 2.0 * 2.0 * self.batch * (dc * c) as f64; // attn2 q, out, k, v
-        self.flops += 4.0 * n * c as f64; // attn2 products with one key
-        self.flops += 2.0 * n * c2 * 12.0; // GEGLU: C→8C, 4C→C
-    }
-
-    fn transformer(&mut self, c: usize, layers: usize, dc: usize, h: usize, w: usize) {
-        let hw = (h * w) as f64;
-        let n = self.bf * hw;
-        self.linear(n, c, c);
-        self.linear(n, c, c);
-        self.linear(self.frames, c, 4 * c);
-        self.linear(self.frames, 4 * c, c);
-        for _ in 0..layers {
-            self.block(n, c, hw, dc);
-            self.flops += 2.0 * n * (c * c) as f64 * 12.0; // ff_in
-            self.block(n, c, self.frames, dc);
-        }
-    }
-}
-
-fn unet_flops(c: &UNetSpatioTemporalConfig, b: usize, f: usize, h: usize, w: usize) -> f64 {
-    let lv = c.levels().expect("valid config");
-    let ch = &c.block_out_channels;
-    let n = ch.len();
-    let mut k = Count {
-        flops: 0.0,
-        bf: (b * f) as f64,
-        batch: b as f64,
-        frames: f as f64,
-        temb: (4 * ch[0]) as f64,
-    };
-    k.conv(c.in_channels, ch[0], 9, h, w);
-    let (mut hh, mut ww) = (h, w);
-    let mut sizes = vec![];
-    let mut c_in = ch[0];
-    for (i, &c_i) in ch.iter().enumerate() {
-        for l in 0..lv.layers[i] {
-            k.resnet(if l == 0 { c_in } else { c_i }, c_i, hh, ww);
-            if c.down_block_types[i].starts_with("CrossAttn") {
-                k.transformer(c_i, lv.transformer_layers[i], lv.cross_dim[i], hh, ww);
-            }
-        }
-        sizes.push((hh, ww));
-        if i + 1 < n {
-            hh = hh.div_ceil(2);
-            ww = ww.div_ceil(2);
-            k.conv(c_i, c_i, 9, hh, ww);
-        }
-        c_in = c_i;
-    }
-    let top = ch[n - 1];
-    k.resnet(top, top, hh, ww);
-    k.transformer(
-        top,
-        lv.transformer_layers[n - 1],
-        lv.cross_dim[n - 1],
-        hh,
-        ww,
-    );
-    k.resnet(top, top, hh, ww);
-    let mut prev = top;
-    for i in 0..n {
-        let lvl = n - 1 - i;
-        let c_out = ch[lvl];
-        let skip_in = ch[lvl.saturating_sub(1)];
-        let layers = lv.layers[lvl] + 1;
-        (hh, ww) = sizes[lvl];
-        for l in 0..layers {
-            let skip = if l + 1 == layers { skip_in } else { c_out };
-            k.resnet(if l == 0 { prev } else { c_out } + skip, c_out, hh, ww);
-            if c.up_block_types[i].starts_with("CrossAttn") {
-                let t = lv.transformer_layers[lvl];
-                k.transformer(c_out, t, lv.cross_dim[lvl], hh, ww);
-            }
-        }
-        if i + 1 < n {
-            let (uh, uw) = sizes[lvl - 1];
-            k.conv(c_out, c_out, 9, uh, uw);
-        }
-        prev = c_out;
-    }
-    k.conv(ch[0], c.out_channels, 9, h, w);
-    k.flops
-}
-
-/// Bytes of the weights as the loader stores them (with `f16`: rank ≥ 2 as f16, the rest f32).
-fn weight_bytes(ctx: &Ctx, c: &UNetSpatioTemporalConfig, f16: bool) -> (u64, usize) {
-    let w = Weights::shapes_only();
-    UNetSpatioTemporalConditionModel::new(ctx, c, &w).expect("builds");
-    let req = w.requested();
-    let bytes = req
-        .iter()
-        .map(|(_, s)| {
-            let half = f16 && s.len() >= 2;
-            s.iter().product::<usize>() as u64 * if half { 2 } else { 4 }
-        })
-        .sum();
-    let params = req.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
-    (bytes, params)
-}
-
-/// The plan's peak for a no-grad call on [B·F] frames of h×w latents: the weights, every
-/// skip state (held until its up layer), the hidden state at the deepest point, and the
-/// largest transient of one block: in a level-ℓ transformer with C channels over N tokens,
-/// ~14 N·C-sized f32 tensors alive at once (residual, norms, q/k/v before and after the
-/// head permute, attention output, sums) plus the GEGLU projection [N, 8C] (run in row
-/// blocks under the binding limit, so one block's worth where N·8C exceeds it).
-fn planned_peak(
-    ctx: &Ctx,
-    c: &UNetSpatioTemporalConfig,
-    f16: bool,
-    (bf, h, w): (usize, usize, usize),
-) -> u64 {
-    let (weights, _) = weight_bytes(ctx, c, f16);
-    let lv = c.levels().expect("valid config");
-    let ch = &c.block_out_channels;
-    let limit = ctx
-        .gpu
-        .info
-        .max_storage_binding
-        .min(ctx.gpu.info.max_buffer_size);
-    let f32s = |n: usize| n as u64 * 4;
-    let (mut hh, mut ww) = (h, w);
-    let mut skips = f32s(bf * ch[0] * h * w);
-    let mut transient = 0u64;
-    for (i, &c_i) in ch.iter().enumerate() {
-        let n = bf * hh * ww;
-        skips += f32s(n * c_i) * lv.layers[i] as u64;
-        let geglu = f32s(n * 8 * c_i).min(limit);
-        transient = transient.max(14 * f32s(n * c_i) + geglu);
-        if i + 1 < ch.len() {
-            hh = hh.div_ceil(2);
-            ww = ww.div_ceil(2);
-            skips += f32s(bf * c_i * hh * ww);
-        }
-    }
-    weights + skips + transient
-}
-
 fn unet_case(
     ctx: &Ctx,
     name: &str,
@@ -356,88 +185,6 @@ fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
         let ratio = unet_case(ctx, "full", &full, &weights, (1, 2, side, side), (1, gemm)) / gemm;
         println!("svd unet full / gemm gflops ratio={ratio:.2} (goal >= 0.5)");
     }
-}
-
-/// FLOPs of the VAE's convolutions, linear layers and attention products.
-struct VaeFlops {
-    total: f64,
-}
-
-impl VaeFlops {
-    fn conv(&mut self, n: usize, cin: usize, cout: usize, taps: usize, h: usize, w: usize) {
-        self.total += 2.0 * (n * cin * cout * taps * h * w) as f64;
-    }
-
-    fn resnet(&mut self, n: usize, cin: usize, cout: usize, h: usize, w: usize) {
-        self.conv(n, cin, cout, 9, h, w);
-        self.conv(n, cout, cout, 9, h, w);
-        if cin != cout {
-            self.conv(n, cin, cout, 1, h, w);
-        }
-    }
-
-    /// SpatioTemporalResBlock: the 2-D block and two (3, 1, 1) convs.
-    fn st_resnet(&mut self, n: usize, cin: usize, cout: usize, h: usize, w: usize) {
-        self.resnet(n, cin, cout, h, w);
-        self.conv(n, cout, cout, 3, h, w);
-        self.conv(n, cout, cout, 3, h, w);
-    }
-
-    fn attention(&mut self, n: usize, c: usize, h: usize, w: usize) {
-        let l = h * w;
-        self.total += 2.0 * (4 * n * l * c * c) as f64 + 4.0 * (n * l * l * c) as f64;
-    }
-}
-
-fn encode_flops(c: &AutoencoderKLTemporalDecoderConfig, n: usize, h: usize, w: usize) -> f64 {
-    let bc = &c.block_out_channels;
-    let mut f = VaeFlops { total: 0.0 };
-    let (mut h, mut w) = (h, w);
-    f.conv(n, c.in_channels, bc[0], 9, h, w);
-    let mut prev = bc[0];
-    for (i, &out) in bc.iter().enumerate() {
-        for j in 0..c.layers_per_block {
-            f.resnet(n, if j == 0 { prev } else { out }, out, h, w);
-        }
-        if i + 1 < bc.len() {
-            (h, w) = ((h - 2) / 2 + 1, (w - 2) / 2 + 1);
-            f.conv(n, out, out, 9, h, w);
-        }
-        prev = out;
-    }
-    f.resnet(n, prev, prev, h, w);
-    f.attention(n, prev, h, w);
-    f.resnet(n, prev, prev, h, w);
-    f.conv(n, prev, 2 * c.latent_channels, 9, h, w);
-    f.conv(n, 2 * c.latent_channels, 2 * c.latent_channels, 1, h, w);
-    f.total
-}
-
-fn decode_flops(c: &AutoencoderKLTemporalDecoderConfig, n: usize, h: usize, w: usize) -> f64 {
-    let bc = &c.block_out_channels;
-    let last = *bc.last().unwrap();
-    let mut f = VaeFlops { total: 0.0 };
-    let (mut h, mut w) = (h, w);
-    f.conv(n, c.latent_channels, last, 9, h, w);
-    f.st_resnet(n, last, last, h, w);
-    if c.layers_per_block > 1 {
-        f.attention(n, last, h, w);
-        f.st_resnet(n, last, last, h, w);
-    }
-    let mut prev = last;
-    for (i, &out) in bc.iter().rev().enumerate() {
-        for j in 0..=c.layers_per_block {
-            f.st_resnet(n, if j == 0 { prev } else { out }, out, h, w);
-        }
-        if i + 1 < bc.len() {
-            (h, w) = (2 * h, 2 * w);
-            f.conv(n, out, out, 9, h, w);
-        }
-        prev = out;
-    }
-    f.conv(n, bc[0], c.out_channels, 9, h, w);
-    f.conv(n, c.out_channels, c.out_channels, 3, h, w);
-    f.total
 }
 
 fn vae_case(
@@ -499,18 +246,6 @@ fn vae_case(
     line("encode_grad_chunk1", 4.0 * enc, time(ctx, runs, &grad));
 }
 
-/// vae/config.json of stabilityai/stable-video-diffusion-img2vid[-xt]
-/// (../shared/reference/svd/configs_img2vid_xt.json).
-fn vae_published() -> AutoencoderKLTemporalDecoderConfig {
-    AutoencoderKLTemporalDecoderConfig::from_json(
-        r#"{"_class_name": "AutoencoderKLTemporalDecoder", "block_out_channels": [128, 256, 512, 512],
-            "down_block_types": ["DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D",
-            "DownEncoderBlock2D"], "force_upcast": true, "in_channels": 3, "latent_channels": 4,
-            "layers_per_block": 2, "out_channels": 3, "sample_size": 768, "scaling_factor": 0.18215}"#,
-    )
-    .unwrap()
-}
-
 fn vae_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
     let tiny_text = include_str!("../tests/fixtures/svd/vae/config.json");
     let tiny = AutoencoderKLTemporalDecoderConfig::from_json(tiny_text).unwrap();
@@ -519,20 +254,6 @@ fn vae_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
         let size = env_usize("SVD_BENCH_VAE_SIZE", 256);
         vae_case(ctx, "full", &vae_published(), size, (1, gemm));
     }
-}
-
-/// FLOPs of one CLIP vision call on B images: the patch conv, per layer the q/k/v/out
-/// projections, both attention products over all tokens and the MLP, and the projection of
-/// the class token.
-fn clip_flops(c: &ClipVisionConfig, b: usize) -> f64 {
-    let (d, t) = (c.hidden_size as f64, c.tokens() as f64);
-    let patches = t - 1.0;
-    let patch = 2.0 * patches * d * (c.num_channels * c.patch_size * c.patch_size) as f64;
-    let layer = 2.0 * t * d * d * 4.0
-        + 2.0 * 2.0 * t * t * d
-        + 2.0 * 2.0 * t * d * c.intermediate_size as f64;
-    let proj = 2.0 * d * c.projection_dim as f64;
-    b as f64 * (patch + c.num_hidden_layers as f64 * layer + proj)
 }
 
 fn clip_case(
@@ -564,18 +285,6 @@ fn clip_case(
         gemm,
         &format!(" load_s={load_s:.1}"),
     );
-}
-
-/// image_encoder/config.json of stabilityai/stable-video-diffusion-img2vid[-xt]
-/// (../shared/reference/svd/configs_img2vid_xt.json): OpenCLIP ViT-H/14.
-fn clip_published() -> ClipVisionConfig {
-    ClipVisionConfig::from_json(
-        r#"{"architectures": ["CLIPVisionModelWithProjection"], "hidden_act": "gelu",
-            "hidden_size": 1280, "image_size": 224, "intermediate_size": 5120,
-            "layer_norm_eps": 1e-05, "model_type": "clip_vision_model", "num_attention_heads": 16,
-            "num_channels": 3, "num_hidden_layers": 32, "patch_size": 14, "projection_dim": 1024}"#,
-    )
-    .unwrap()
 }
 
 fn clip_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {

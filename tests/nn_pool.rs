@@ -1,6 +1,7 @@
 //! max_pool2d against an f64 CPU reference (forward ≤ 1e-6: it only selects values) and its
 //! VJP against central differences; overlapping (3×3 s2, AlexNet), tiling (2×2 s2, VGG) and
-//! padded windows, odd sizes, batch > 1. The phase profiler's accounting (nesting, counts).
+//! padded windows, odd sizes, batch > 1. The phase profiler's accounting (nesting, counts);
+//! trimming the pool while a dispatch that reads a given-back buffer is still unsubmitted.
 
 mod common;
 
@@ -100,4 +101,17 @@ fn phase_times_exclude_nested_phases() {
     assert!(p[1].ms >= 120.0, "{p:?}");
     assert!(p[0].ms >= 40.0 && p[0].ms < 120.0, "{p:?}");
     assert!(ctx.take_profile().is_empty());
+}
+
+/// A tensor dropped while a recorded (unsubmitted) dispatch still reads it goes back to the
+/// pool; trimming the pool then must not destroy it before the dispatch is submitted.
+#[test]
+fn trim_pool_waits_for_recorded_dispatches() {
+    let ctx = ctx();
+    let a = ctx.from_slice(&[1.0, 2.0, 3.0, 4.0], &[4]).unwrap();
+    let b = ctx.add_scalar(&a, 1.0).unwrap();
+    drop(a);
+    ctx.trim_pool();
+    assert_eq!(ctx.to_vec(&b), [2.0, 3.0, 4.0, 5.0]);
+    assert_eq!(ctx.pool_stats().free_bytes, 0);
 }

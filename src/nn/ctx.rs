@@ -131,8 +131,11 @@ impl Ctx {
         self.dispatches.get()
     }
 
-    /// Frees the pool's idle buffers.
+    /// Frees the pool's idle buffers. Waits for the recorded dispatches first: a buffer
+    /// given back to the pool may still be read by a dispatch not yet submitted, and a
+    /// destroyed buffer fails the submit.
     pub fn trim_pool(&self) {
+        self.sync();
         self.pool.trim();
     }
 
