@@ -6,7 +6,8 @@
 
 use gsd::nets::svd_unet::{UNetSpatioTemporalConditionModel, UNetSpatioTemporalConfig};
 use gsd::nets::svd_vae::AutoencoderKLTemporalDecoderConfig;
-use gsd::nets::{ClipVisionConfig, Weights};
+use gsd::nets::vit::ViTConfig;
+use gsd::nets::{ClipVisionConfig, DPTConfig, Weights};
 use gsd::nn::Ctx;
 
 /// FLOPs of one UNet call on [B, F, C, h, w], walking the blocks as the model builds them.
@@ -134,16 +135,7 @@ pub fn unet_flops(c: &UNetSpatioTemporalConfig, b: usize, f: usize, h: usize, w:
 pub fn weight_bytes(ctx: &Ctx, c: &UNetSpatioTemporalConfig, f16: bool) -> (u64, usize) {
     let w = Weights::shapes_only();
     UNetSpatioTemporalConditionModel::new(ctx, c, &w).expect("builds");
-    let req = w.requested();
-    let bytes = req
-        .iter()
-        .map(|(_, s)| {
-            let half = f16 && s.len() >= 2;
-            s.iter().product::<usize>() as u64 * if half { 2 } else { 4 }
-        })
-        .sum();
-    let params = req.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
-    (bytes, params)
+    requested_bytes(&w, f16)
 }
 
 /// The plan's peak for a no-grad call on [B·F] frames of h×w latents: the weights, every
@@ -302,4 +294,98 @@ pub fn clip_published() -> ClipVisionConfig {
             "num_channels": 3, "num_hidden_layers": 32, "patch_size": 14, "projection_dim": 1024}"#,
     )
     .unwrap()
+}
+
+/// FLOPs of a ViT encoder over `tokens` tokens of width `d` (per layer the q/k/v/out
+/// projections, both attention products and the MLP).
+pub fn vit_layers_flops(d: usize, tokens: usize, layers: usize, inter: usize) -> f64 {
+    let (d, t) = (d as f64, tokens as f64);
+    layers as f64 * (2.0 * t * d * d * 4.0 + 4.0 * t * t * d + 4.0 * t * d * inter as f64)
+}
+
+/// FLOPs of one DINO ViT call on one `size`² image: patch embedding and the layers.
+pub fn vit_flops(c: &ViTConfig) -> f64 {
+    let p = c.image_size / c.patch_size;
+    let patch = 2.0 * (p * p * c.hidden_size * c.num_channels * c.patch_size.pow(2)) as f64;
+    patch + vit_layers_flops(c.hidden_size, p * p + 1, c.num_hidden_layers, c.intermediate_size)
+}
+
+/// FLOPs of DPT-Hybrid (BiT-R50 stem and three bottleneck stages, ViT-B/16 on the 1/16 map,
+/// the neck's reassemble convs and fusion units, the depth head) on one h×w image;
+/// approximate: 1×1 resampling convs and norms are left out.
+pub fn dpt_hybrid_flops(c: &DPTConfig, h: usize, w: usize) -> f64 {
+    let conv = |cin: usize, cout: usize, k: usize, h: usize, w: usize| {
+        2.0 * (cin * cout * k * k * h * w) as f64
+    };
+    let mut f = conv(3, 64, 7, h / 2, w / 2);
+    let (mut cin, mut s) = (64, 4);
+    for (&depth, &out) in [3usize, 4, 9].iter().zip(&[256usize, 512, 1024]) {
+        let mid = out / 4;
+        let (hh, ww) = (h / s, w / s);
+        for b in 0..depth {
+            f += conv(cin, mid, 1, hh, ww) + conv(mid, mid, 3, hh, ww) + conv(mid, out, 1, hh, ww);
+            if b == 0 {
+                f += conv(cin, out, 1, hh, ww);
+            }
+            cin = out;
+        }
+        s *= 2;
+    }
+    s /= 2;
+    let tokens = (h / s) * (w / s) + 1;
+    f += conv(1024, c.hidden_size, 1, h / s, w / s);
+    f += vit_layers_flops(
+        c.hidden_size,
+        tokens,
+        c.num_hidden_layers,
+        c.intermediate_size,
+    );
+    let fu = c.fusion_hidden_size;
+    // four reassembled maps at 1/4 … 1/32, each a 3×3 conv to the fusion width and a fusion
+    // stage of two residual units (two 3×3 convs each), then the head at 1/2 and full size
+    for (i, &nc) in c.neck_hidden_sizes.iter().enumerate() {
+        let (hh, ww) = (h / (4 << i), w / (4 << i));
+        f += conv(nc, fu, 3, hh, ww) + 4.0 * conv(fu, fu, 3, hh, ww);
+    }
+    f + conv(fu, fu / 2, 3, h / 2, w / 2) + conv(fu / 2, 32, 3, h, w) + conv(32, 1, 1, h, w)
+}
+
+/// Intel/dpt-hybrid-midas's config.json (the BiT backbone is transformers' default for
+/// DPT-Hybrid, as that file leaves it).
+pub fn dpt_hybrid_published() -> DPTConfig {
+    DPTConfig::from_json(
+        r#"{"architectures": ["DPTForDepthEstimation"], "backbone_featmap_shape": [1, 1024, 24, 24],
+            "backbone_out_indices": [2, 5, 8, 11], "fusion_hidden_size": 256, "hidden_act": "gelu",
+            "hidden_size": 768, "image_size": 384, "intermediate_size": 3072, "is_hybrid": true,
+            "layer_norm_eps": 1e-12, "model_type": "dpt", "neck_hidden_sizes": [256, 512, 768, 768],
+            "neck_ignore_stages": [0, 1], "num_attention_heads": 12, "num_channels": 3,
+            "num_hidden_layers": 12, "patch_size": 16, "qkv_bias": true, "readout_type": "project",
+            "reassemble_factors": [1, 1, 1, 0.5]}"#,
+    )
+    .unwrap()
+}
+
+/// facebook/dino-vits16's config.json.
+pub fn dino_vits16_published() -> ViTConfig {
+    ViTConfig::from_json(
+        r#"{"architectures": ["ViTModel"], "hidden_act": "gelu", "hidden_size": 384,
+            "image_size": 224, "intermediate_size": 1536, "layer_norm_eps": 1e-12,
+            "model_type": "vit", "num_attention_heads": 6, "num_channels": 3,
+            "num_hidden_layers": 12, "patch_size": 16, "qkv_bias": true}"#,
+    )
+    .unwrap()
+}
+
+/// Bytes and count of the parameters a model requests when built from `w` (shapes only),
+/// stored as the loader stores them (with `f16`: rank ≥ 2 as f16, the rest f32).
+pub fn requested_bytes(w: &Weights, f16: bool) -> (u64, usize) {
+    let req = w.requested();
+    let bytes = req
+        .iter()
+        .map(|(_, s)| {
+            let half = f16 && s.len() >= 2;
+            s.iter().product::<usize>() as u64 * if half { 2 } else { 4 }
+        })
+        .sum();
+    (bytes, req.iter().map(|(_, s)| s.iter().product::<usize>()).sum())
 }
