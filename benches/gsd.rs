@@ -141,9 +141,11 @@ fn main() {
         );
     }
     tiny_step(&gpu, &ctx, &g, &rast, runs.min(3));
-    full_size_plan(&ctx, std::env::var("GSD_BENCH_FULL").is_ok_and(|v| v == "1"));
+    full_size_plan(
+        &ctx,
+        std::env::var("GSD_BENCH_FULL").is_ok_and(|v| v == "1"),
+    );
 }
-
 
 /// Network phases of a step (the rest is render, warp, losses, the rasterizer backward, the
 /// DDIM arithmetic and glue).
@@ -198,7 +200,9 @@ fn tiny_step(gpu: &Gpu, ctx: &Ctx, g: &GsdRender, rast: &Rasterizer, runs: usize
             let t = Instant::now();
             let r = ctx.phase("render", || g.render(gpu, rast, &gs, &cams, &settings));
             let r = r.unwrap();
-            let frames = ctx.phase("frames_tensor", || g.frames_tensor(ctx, &r)).unwrap();
+            let frames = ctx
+                .phase("frames_tensor", || g.frames_tensor(ctx, &r))
+                .unwrap();
             let targets = ctx
                 .phase("targets", || g.warped_targets(gpu, ctx, &r, &pm, &dcfg))
                 .unwrap();
@@ -245,19 +249,13 @@ fn tiny_step(gpu: &Gpu, ctx: &Ctx, g: &GsdRender, rast: &Rasterizer, runs: usize
             totals.push(total);
         }
         let total = median(totals);
-        let parts: Vec<(&str, f64)> = per_phase
-            .into_iter()
-            .map(|(n, v)| (n, median(v)))
-            .collect();
+        let parts: Vec<(&str, f64)> = per_phase.into_iter().map(|(n, v)| (n, median(v))).collect();
         let network: f64 = parts
             .iter()
             .filter(|(n, _)| NETWORK.contains(n))
             .map(|(_, ms)| ms)
             .sum();
-        let list: Vec<String> = parts
-            .iter()
-            .map(|(n, ms)| format!("{n} {ms:.1}"))
-            .collect();
+        let list: Vec<String> = parts.iter().map(|(n, ms)| format!("{n} {ms:.1}")).collect();
         println!(
             "gsd step tiny {case} {FRAMES} frames {w}x{h}: {total:.1} ms (median of {runs}; ms: {}); \
              non-network share {:.1}% (goal < 20%)",
@@ -413,7 +411,10 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
                 .from_slice(&noise(fr * 8 * side * side, 1), &[1, fr, 8, side, side])
                 .unwrap();
             let c = ctx.from_slice(&noise(dc, 2), &[1, 1, dc]).unwrap();
-            drop(unet.forward(ctx, &x, &[0.4], &c, &[6.0, 127.0, 0.02]).unwrap());
+            drop(
+                unet.forward(ctx, &x, &[0.4], &c, &[6.0, 127.0, 0.02])
+                    .unwrap(),
+            );
         });
         (fr * side * side, bytes)
     };
@@ -479,15 +480,8 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
         drop(ctx.backward(&projected(ctx, &y)).unwrap());
     });
     drop((dino, grad_enabled));
-    let pts = |p: [(usize, u64); 2]| {
-        format!(
-            "{}@{} {}@{}",
-            mib(p[0].1),
-            p[0].0,
-            mib(p[1].1),
-            p[1].0
-        )
-    };
+    let pts =
+        |p: [(usize, u64); 2]| format!("{}@{} {}@{}", mib(p[0].1), p[0].0, mib(p[1].1), p[1].0);
     println!(
         "gsd plan measured MiB@frames·px: unet no-grad {} (latent px); vae encode+grad {}; \
          vae decode+grad {} (latent px·64); dpt+grad {}; dino+grad {} at {side}²",

@@ -21,7 +21,9 @@
 //! Environment: SVD_BENCH_RUNS timed runs per case (default 3; full cases run once after the
 //! warm-up), SVD_BENCH_FULL=1 the full-size cases, SVD_BENCH_FULL_LATENT the full UNet's
 //! latent side (default 32; 16 for a 128×128 px call on slow adapters), SVD_BENCH_VAE_SIZE
-//! the full VAE's H = W (default 256), SVD_BENCH_ONLY=unet|vae|clip one network.
+//! the full VAE's H = W (default 256), SVD_BENCH_ONLY=unet|vae|clip one network,
+//! SVD_BENCH_OPS=1 one more UNet call with the time per op kind (gemm, conv's im2col,
+//! attention, norm, other).
 //!
 //! FLOPs count convs, linears and the attention products (2 per multiply-add); norms,
 //! activations and copies are not counted (a backward as 2× the forward plus the
@@ -155,13 +157,51 @@ fn unet_case(
         model.forward(ctx, &sample, &ts, &context, &ids).unwrap()
     });
     let planned = planned_peak(ctx, config, weights.f16, (b * f, h, w));
-    report(
-        &format!("unet {name} b={b} f={f} latent={h}x{w}"),
+    let what = format!("unet {name} b={b} f={f} latent={h}x{w}");
+    let gflops = report(
+        &what,
         unet_flops(config, b, f, h, w),
         &timing,
         gemm,
         &format!(" planned_peak_mib={} load_s={load_s:.1}", planned >> 20),
-    )
+    );
+    if std::env::var("SVD_BENCH_OPS").is_ok_and(|v| v == "1") {
+        op_kinds(ctx, &what, &|| {
+            model.forward(ctx, &sample, &ts, &context, &ids).unwrap()
+        });
+    }
+    gflops
+}
+
+/// One more call with each op kind timed on its own (a sync at both edges of every GEMM,
+/// conv, attention and norm, so slower than the timed calls): where the time goes.
+fn op_kinds(ctx: &Ctx, what: &str, f: &dyn Fn() -> Tensor) {
+    ctx.sync();
+    ctx.start_profile_ops();
+    let t = Instant::now();
+    drop(f());
+    ctx.sync();
+    let total = t.elapsed().as_secs_f64() * 1e3;
+    let p = ctx.take_profile();
+    let named: f64 = p.iter().map(|q| q.ms).sum();
+    let mut parts: Vec<String> = p
+        .iter()
+        .map(|q| {
+            format!(
+                "{} {:.0} ms {:.0}% ({} calls)",
+                q.name,
+                q.ms,
+                100.0 * q.ms / total,
+                q.calls
+            )
+        })
+        .collect();
+    parts.push(format!(
+        "other {:.0} ms {:.0}%",
+        total - named,
+        100.0 * (total - named) / total
+    ));
+    println!("svd {what} op kinds ms={total:.0}: {}", parts.join(", "));
 }
 
 fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {

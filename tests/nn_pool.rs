@@ -115,3 +115,31 @@ fn trim_pool_waits_for_recorded_dispatches() {
     assert_eq!(ctx.to_vec(&b), [2.0, 3.0, 4.0, 5.0]);
     assert_eq!(ctx.pool_stats().free_bytes, 0);
 }
+
+/// Op kinds are phases only under start_profile_ops: a conv is its im2col (conv) around a
+/// GEMM (gemm), each counted once.
+#[test]
+fn op_kinds_are_timed_only_when_asked() {
+    use gsd::nn::Conv2d;
+    let ctx = ctx();
+    let x = ctx.from_slice(&[0.5; 2 * 8 * 8], &[1, 2, 8, 8]).unwrap();
+    let w = ctx.from_slice(&[0.25; 3 * 2 * 9], &[3, 2, 3, 3]).unwrap();
+    let p = Conv2d {
+        padding: (1, 1),
+        ..Conv2d::default()
+    };
+    ctx.start_profile();
+    ctx.phase("step", || ctx.conv2d(&x, &w, None, p).unwrap());
+    let names: Vec<&str> = ctx.take_profile().iter().map(|q| q.name).collect();
+    assert_eq!(names, ["step"]);
+    ctx.start_profile_ops();
+    let y = ctx.conv2d(&x, &w, None, p).unwrap();
+    let calls: Vec<(&str, usize)> = ctx
+        .take_profile()
+        .iter()
+        .map(|q| (q.name, q.calls))
+        .collect();
+    assert_eq!(calls, [("conv", 1), ("gemm", 1)]);
+    // interior pixels see all 18 taps: 18 · 0.5 · 0.25
+    assert_eq!(ctx.to_vec(&y)[9], 2.25);
+}

@@ -307,7 +307,13 @@ pub fn vit_layers_flops(d: usize, tokens: usize, layers: usize, inter: usize) ->
 pub fn vit_flops(c: &ViTConfig) -> f64 {
     let p = c.image_size / c.patch_size;
     let patch = 2.0 * (p * p * c.hidden_size * c.num_channels * c.patch_size.pow(2)) as f64;
-    patch + vit_layers_flops(c.hidden_size, p * p + 1, c.num_hidden_layers, c.intermediate_size)
+    patch
+        + vit_layers_flops(
+            c.hidden_size,
+            p * p + 1,
+            c.num_hidden_layers,
+            c.intermediate_size,
+        )
 }
 
 /// FLOPs of DPT-Hybrid (BiT-R50 stem and three bottleneck stages, ViT-B/16 on the 1/16 map,
@@ -387,5 +393,8 @@ pub fn requested_bytes(w: &Weights, f16: bool) -> (u64, usize) {
             s.iter().product::<usize>() as u64 * if half { 2 } else { 4 }
         })
         .sum();
-    (bytes, req.iter().map(|(_, s)| s.iter().product::<usize>()).sum())
+    (
+        bytes,
+        req.iter().map(|(_, s)| s.iter().product::<usize>()).sum(),
+    )
 }

@@ -2,6 +2,8 @@
 //! at both edges (so its time is its own work, not what was queued before it), which costs
 //! two syncs a phase; off unless [`Ctx::start_profile`] turned it on. Phases nest: a phase's
 //! time excludes the phases inside it, so the times add up to the profiled wall time.
+//! [`Ctx::start_profile_ops`] also times the op kinds the runtime names (gemm, conv — its
+//! im2col and bias, the GEMM inside excluded —, attention, norm), for a network's breakdown.
 
 use super::Ctx;
 use std::time::Instant;
@@ -19,6 +21,8 @@ pub struct PhaseTime {
 #[derive(Default)]
 pub(crate) struct Profile {
     phases: Vec<PhaseTime>,
+    /// Op kinds too ([`Ctx::op_phase`]).
+    ops: bool,
     /// Time spent in nested phases, per open phase.
     open: Vec<f64>,
 }
@@ -27,6 +31,24 @@ impl Ctx {
     /// Starts (or restarts) recording phase times.
     pub fn start_profile(&self) {
         *self.profile.borrow_mut() = Some(Profile::default());
+    }
+
+    /// [`Ctx::start_profile`] with the op kinds as phases too.
+    pub fn start_profile_ops(&self) {
+        *self.profile.borrow_mut() = Some(Profile {
+            ops: true,
+            ..Profile::default()
+        });
+    }
+
+    /// An op kind's phase: timed only under [`Ctx::start_profile_ops`].
+    pub(crate) fn op_phase<T>(&self, name: &'static str, f: impl FnOnce() -> T) -> T {
+        let ops = self.profile.borrow().as_ref().is_some_and(|p| p.ops);
+        if ops {
+            self.phase(name, f)
+        } else {
+            f()
+        }
     }
 
     /// The phase times since [`Ctx::start_profile`], in the order they were first entered; stops
@@ -41,7 +63,8 @@ impl Ctx {
 
     /// Runs `f` as the phase `name` (module docs); just runs it when not profiling.
     pub fn phase<T>(&self, name: &'static str, f: impl FnOnce() -> T) -> T {
-        if self.profile.borrow().is_none() {
+        let on = self.profile.borrow().is_some();
+        if !on {
             return f();
         }
         self.sync();

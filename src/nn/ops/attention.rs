@@ -46,6 +46,10 @@ impl Ctx {
     /// the same leading axes, D and Dv multiples of 4 up to 128. Memory is linear in the
     /// sequence lengths; the backward recomputes the probabilities.
     pub fn sdpa(&self, q: &Tensor, k: &Tensor, v: &Tensor, scale: f32) -> Result<Tensor> {
+        self.op_phase("attention", || self.sdpa_impl(q, k, v, scale))
+    }
+
+    fn sdpa_impl(&self, q: &Tensor, k: &Tensor, v: &Tensor, scale: f32) -> Result<Tensor> {
         let r = q.rank();
         ensure!(
             r >= 2 && k.rank() == r && v.rank() == r,

@@ -253,6 +253,16 @@ impl Ctx {
         bias: Option<&Tensor>,
         p: Conv2d,
     ) -> Result<Tensor> {
+        self.op_phase("conv", || self.conv2d_impl(x, weight, bias, p))
+    }
+
+    fn conv2d_impl(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        p: Conv2d,
+    ) -> Result<Tensor> {
         ensure!(
             x.rank() == 4 && weight.rank() == 4,
             "conv2d of {:?} with weight {:?}",

@@ -400,6 +400,17 @@ impl Ctx {
         tb: bool,
         bias: Option<&Tensor>,
     ) -> Result<Tensor> {
+        self.op_phase("gemm", || self.gemm_impl(a, b, ta, tb, bias))
+    }
+
+    fn gemm_impl(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        ta: bool,
+        tb: bool,
+        bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
         ensure!(
             a.rank() >= 2 && b.rank() >= 2,
             "matmul needs rank ≥ 2, got {:?} and {:?}",

@@ -97,6 +97,16 @@ impl Ctx {
         bias: Option<&Tensor>,
         eps: f32,
     ) -> Result<Tensor> {
+        self.op_phase("norm", || self.layer_norm_impl(x, weight, bias, eps))
+    }
+
+    fn layer_norm_impl(
+        &self,
+        x: &Tensor,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        eps: f32,
+    ) -> Result<Tensor> {
         let c = x.shape().last().copied().unwrap_or(0);
         for t in [weight, bias].into_iter().flatten() {
             ensure!(
@@ -123,6 +133,19 @@ impl Ctx {
     /// Group norm of NC… input (statistics per sample and group of C/groups channels),
     /// with optional per-channel weight and bias (shape `[C]`).
     pub fn group_norm(
+        &self,
+        x: &Tensor,
+        groups: usize,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        eps: f32,
+    ) -> Result<Tensor> {
+        self.op_phase("norm", || {
+            self.group_norm_impl(x, groups, weight, bias, eps)
+        })
+    }
+
+    fn group_norm_impl(
         &self,
         x: &Tensor,
         groups: usize,
