@@ -452,6 +452,10 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     };
     let dec_pts = [dec_at(4), dec_at(8)];
     let dec_plan = extrapolate(dec_pts, s.decode_chunk.min(f) * h * w);
+    let by_chunk: Vec<String> = [14, 8, 7, 4, 2, 1]
+        .iter()
+        .map(|&c| format!("{c}: {}", mib(extrapolate(dec_pts, c * h * w))))
+        .collect();
     drop(vae);
     // DPT with its input gradient, 1 frame of 128×96 and 256×192 px; DINO at its 224
     let dpt = DptForDepthEstimation::new(ctx, &dpt_c, &rw(13)).unwrap();
@@ -467,7 +471,9 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
         (pw * ph, bytes)
     };
     let dpt_pts = [dpt_at((128, 96)), dpt_at((256, 192))];
-    let dpt_plan = f as u64 * extrapolate(dpt_pts, dw * dh);
+    // dpt_depth checkpoints each frame: one frame's activations, plus every frame's input
+    // and output kept for the backward
+    let dpt_plan = extrapolate(dpt_pts, dw * dh) + (f as u64 - 1) * 4 * 4 * (dw * dh) as u64;
     drop(dpt);
     let dino = ViTModel::new(ctx, &dino_c, &rw(14)).unwrap();
     let side = dino_c.image_size;
@@ -491,8 +497,12 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
         pts(dpt_pts),
         mib(dino_plan)
     );
+    println!(
+        "gsd plan decoder+grad MiB by decode_chunk at {w}x{h}: {}",
+        by_chunk.join(", ")
+    );
     // the guidance energy holds the decoded frames' DPT and DINO graphs while the decoder's
-    // checkpoint recomputes in their backward: counted together (an upper bound)
+    // checkpoints recompute in their backward: counted together (an upper bound)
     let guidance = dec_plan + dpt_plan + dino_plan;
     let phases = [
         ("unet call", unet_plan),
@@ -506,7 +516,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
         .collect();
     println!(
         "gsd plan peak at the defaults: {} MiB = weights {} + the largest phase (MiB: {}; decoder \
-         {} (decode_chunk {}), dpt {} ({f} frames), dino {}); fits 24 GiB: {}",
+         {} (decode_chunk {}), dpt {} ({f} frames, one at a time), dino {}); fits 24 GiB: {}",
         mib(peak),
         mib(weight_total),
         list.join(", "),

@@ -143,3 +143,38 @@ fn op_kinds_are_timed_only_when_asked() {
     // interior pixels see all 18 taps: 18 · 0.5 · 0.25
     assert_eq!(ctx.to_vec(&y)[9], 2.25);
 }
+
+/// A conv recorded for the backward keeps its input, not the im2col matrix (k·k times the
+/// input): after the forward, only about the output is live beyond the inputs.
+#[test]
+fn conv_graph_does_not_keep_the_im2col_matrix() {
+    let ctx = ctx();
+    let (c, s) = (16, 32);
+    let x = ctx
+        .from_slice(&vec![0.5; c * s * s], &[1, c, s, s])
+        .unwrap()
+        .with_grad();
+    let w = ctx
+        .from_slice(&vec![0.01; c * c * 9], &[c, c, 3, 3])
+        .unwrap()
+        .with_grad();
+    let p = gsd::nn::Conv2d {
+        padding: (1, 1),
+        ..Default::default()
+    };
+    ctx.sync();
+    let before = ctx.pool_stats().live_bytes;
+    let y = ctx.conv2d(&x, &w, None, p).unwrap();
+    ctx.sync();
+    let kept = ctx.pool_stats().live_bytes - before;
+    let image = (c * s * s * 4) as u64;
+    assert!(
+        kept <= 2 * image,
+        "{kept} bytes live after the forward (im2col: {})",
+        9 * image
+    );
+    let g = ctx.backward(&ctx.sum_all(&y).unwrap()).unwrap();
+    // interior input pixels feed 9 taps of every output channel: 16 · 9 · 0.01
+    let dx = ctx.to_vec(g.get(&x).unwrap());
+    assert!((dx[s + 1] - 1.44).abs() < 1e-5, "{}", dx[s + 1]);
+}

@@ -687,3 +687,32 @@ fn classifier_free_guidance_mixes_the_unconditional_prediction_per_frame() {
     eprintln!("CFG ε̂ vs the halves by hand: {err:.2e}");
     assert!(err < 1e-5, "{err}");
 }
+
+/// With gradients recorded, DPT runs one checkpointed picture at a time: the same depths as
+/// one batched call without gradients, and the input gradient equals the per-picture ones
+/// stacked (each picture's through its own single-picture call).
+#[test]
+fn dpt_depth_per_picture_checkpoints_match_the_batch() {
+    let sc = scene();
+    let ctx = &sc.ctx;
+    let batched = {
+        let _ng = ctx.no_grad();
+        dpt_depth(ctx, &sc.nets, &sc.frames, H, W).unwrap()
+    };
+    let _rec = ctx.enable_grad();
+    let x = sc.frames.detach().with_grad();
+    let d = dpt_depth(ctx, &sc.nets, &x, H, W).unwrap();
+    assert_eq!(ctx.to_vec(&d), ctx.to_vec(&batched));
+    let proj = rand_t(ctx, d.shape(), 8, -1.0, 1.0);
+    let loss = ctx.sum_all(&ctx.mul(&d, &proj).unwrap()).unwrap();
+    let g = host(ctx, ctx.backward(&loss).unwrap().get(&x).unwrap());
+    let per = 3 * H * W;
+    for i in 0..F {
+        let xi = ctx.narrow(&sc.frames, 0, i, 1).unwrap().detach().with_grad();
+        let di = dpt_depth(ctx, &sc.nets, &xi, H, W).unwrap();
+        let pi = ctx.narrow(&proj, 0, i, 1).unwrap();
+        let li = ctx.sum_all(&ctx.mul(&di, &pi).unwrap()).unwrap();
+        let gi = host(ctx, ctx.backward(&li).unwrap().get(&xi).unwrap());
+        assert!(max_rel(&g[i * per..(i + 1) * per], &gi) < 1e-5, "frame {i}");
+    }
+}

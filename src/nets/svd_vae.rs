@@ -375,25 +375,77 @@ impl TemporalDecoder {
 
     /// z [B·F, latent, h, w] with F = `num_frames` → [B·F, out, h·s, w·s].
     pub fn forward(&self, ctx: &Ctx, z: &Tensor, num_frames: usize) -> Result<Tensor> {
-        let n = z.shape()[0];
-        let io = ImageOnly::videos(n / num_frames, num_frames);
-        let mut h = self.conv_in.forward(ctx, z)?;
-        h = self.mid_block.forward(ctx, &h, &io)?;
-        for b in &self.up_blocks {
-            for r in &b.resnets {
-                h = r.forward(ctx, &h, None, &io)?;
-            }
-            if let Some(u) = &b.upsampler {
-                h = u.forward(ctx, &h, None)?;
+        let mut h = z.clone();
+        for stage in self.stages() {
+            h = self.stage(ctx, stage, &h, num_frames)?;
+        }
+        Ok(h)
+    }
+
+    /// [`Self::forward`] with each stage (conv_in + mid block, every up-block ResNet and
+    /// upsampler, the output convs) inside its own [`Ctx::checkpoint`]: the graph keeps only
+    /// the stage inputs and the backward rebuilds one stage's activations at a time. Same
+    /// values and gradients.
+    pub fn forward_checkpointed(
+        self: &Rc<Self>,
+        ctx: &Ctx,
+        z: &Tensor,
+        num_frames: usize,
+    ) -> Result<Tensor> {
+        let mut h = z.clone();
+        for stage in self.stages() {
+            let me = self.clone();
+            h = ctx
+                .checkpoint(&[h], move |ctx, xs| {
+                    Ok(vec![me.stage(ctx, stage, &xs[0], num_frames)?])
+                })?
+                .remove(0);
+        }
+        Ok(h)
+    }
+
+    fn stages(&self) -> Vec<Stage> {
+        let mut v = vec![Stage::In];
+        for (b, block) in self.up_blocks.iter().enumerate() {
+            v.extend((0..block.resnets.len()).map(|r| Stage::Resnet(b, r)));
+            if block.upsampler.is_some() {
+                v.push(Stage::Upsample(b));
             }
         }
-        let h = ctx.silu(&self.conv_norm_out.forward(ctx, &h)?)?;
-        let h = self.conv_out.forward(ctx, &h)?;
-        let (hh, ww) = (h.shape()[2], h.shape()[3]);
-        let t = super::svd_blocks::to_channels_frames(ctx, &h, io.batch, num_frames)?;
-        let t = self.time_conv_out.forward(ctx, &t)?;
-        super::svd_blocks::from_channels_frames(ctx, &t, hh, ww)
+        v.push(Stage::Out);
+        v
     }
+
+    fn stage(&self, ctx: &Ctx, stage: Stage, h: &Tensor, num_frames: usize) -> Result<Tensor> {
+        let io = ImageOnly::videos(h.shape()[0] / num_frames, num_frames);
+        match stage {
+            Stage::In => self
+                .mid_block
+                .forward(ctx, &self.conv_in.forward(ctx, h)?, &io),
+            Stage::Resnet(b, r) => self.up_blocks[b].resnets[r].forward(ctx, h, None, &io),
+            Stage::Upsample(b) => {
+                let u = self.up_blocks[b].upsampler.as_ref().expect("listed");
+                u.forward(ctx, h, None)
+            }
+            Stage::Out => {
+                let h = ctx.silu(&self.conv_norm_out.forward(ctx, h)?)?;
+                let h = self.conv_out.forward(ctx, &h)?;
+                let (hh, ww) = (h.shape()[2], h.shape()[3]);
+                let t = super::svd_blocks::to_channels_frames(ctx, &h, io.batch, num_frames)?;
+                let t = self.time_conv_out.forward(ctx, &t)?;
+                super::svd_blocks::from_channels_frames(ctx, &t, hh, ww)
+            }
+        }
+    }
+}
+
+/// A piece of [`TemporalDecoder::forward`].
+#[derive(Debug, Clone, Copy)]
+enum Stage {
+    In,
+    Resnet(usize, usize),
+    Upsample(usize),
+    Out,
 }
 
 /// diffusers `DiagonalGaussianDistribution` of the encoder's moments.
@@ -578,9 +630,10 @@ impl AutoencoderKLTemporalDecoder {
         self.chunks(ctx, z, chunk, |z, len| self.decode(ctx, z, len))
     }
 
-    /// [`Self::decode_chunked`] for training: each chunk runs inside [`Ctx::checkpoint`], so
-    /// the backward keeps only the latents and rebuilds one chunk's activations at a time.
-    /// Same values and gradients.
+    /// [`Self::decode_chunked`] for training: each chunk runs stage by stage inside
+    /// [`Ctx::checkpoint`]s ([`TemporalDecoder::forward_checkpointed`]), so the backward
+    /// keeps the stage inputs and rebuilds one stage's activations at a time. Same values
+    /// and gradients.
     pub fn decode_chunked_checkpointed(
         &self,
         ctx: &Ctx,
@@ -588,11 +641,7 @@ impl AutoencoderKLTemporalDecoder {
         chunk: usize,
     ) -> Result<Tensor> {
         self.chunks(ctx, z, chunk, |z, len| {
-            let dec = self.decoder.clone();
-            let mut out = ctx.checkpoint(std::slice::from_ref(z), move |ctx, zs| {
-                Ok(vec![dec.forward(ctx, &zs[0], len)?])
-            })?;
-            Ok(out.remove(0))
+            self.decoder.forward_checkpointed(ctx, z, len)
         })
     }
 

@@ -24,6 +24,7 @@ use crate::nn::Ctx;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Deserialize;
 use std::path::Path;
+use std::rc::Rc;
 
 /// The SVD pipeline the paper distils (`--svd`).
 pub const SVD_DEFAULT: &str = "stabilityai/stable-video-diffusion-img2vid";
@@ -75,7 +76,8 @@ impl ImageNorm {
 pub struct GsdNets {
     pub svd: SvdPipeline,
     pub dino: ViTModel,
-    pub dpt: DptForDepthEstimation,
+    /// Shared with the closures of the per-frame checkpoints ([`super::gsd_step::dpt_depth`]).
+    pub dpt: Rc<DptForDepthEstimation>,
     /// DINO's input normalisation (its preprocessor_config.json, ImageNet by default).
     pub dino_norm: ImageNorm,
     /// DINO's input side (its processor resizes to size×size; the config's image_size).
@@ -155,7 +157,7 @@ impl GsdNets {
             svd,
             dino: ViTModel::new(ctx, &c.dino, &w.dino)?,
             dino_size: c.dino.image_size,
-            dpt: DptForDepthEstimation::new(ctx, &c.dpt, &w.dpt)?,
+            dpt: Rc::new(DptForDepthEstimation::new(ctx, &c.dpt, &w.dpt)?),
             dpt_size: c.dpt.image_size,
             dino_norm: ImageNorm::IMAGENET,
         })
@@ -203,7 +205,7 @@ impl GsdNets {
             dino: dino_net,
             dino_norm,
             dpt_size: dpt_net.config.image_size,
-            dpt: dpt_net,
+            dpt: Rc::new(dpt_net),
         })
     }
 

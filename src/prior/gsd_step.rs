@@ -300,13 +300,29 @@ pub fn dino_features(ctx: &Ctx, nets: &GsdNets, img: &Tensor) -> Result<Tensor> 
 
 /// DPT relative inverse depth [N, oh, ow] of pictures [N, 3, H, W] in [0, 1]: the MiDaS
 /// input size ([`midas_input_size`], bicubic), DPT's normalisation to [−1, 1], the output
-/// resized bilinearly to (oh, ow); differentiable.
+/// resized bilinearly to (oh, ow); differentiable. With gradients recorded each picture runs
+/// inside its own [`Ctx::checkpoint`], so the backward holds one picture's DPT activations
+/// at a time instead of all N (the same values: DPT treats pictures independently).
 pub fn dpt_depth(ctx: &Ctx, nets: &GsdNets, img: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
     let (h, w) = (img.shape()[2], img.shape()[3]);
     let (iw, ih) = midas_input_size(w, h, nets.dpt_size);
     let x = resize_to(ctx, img, ih, iw, AaFilter::Bicubic)?;
     let x = ctx.add_scalar(&ctx.scale(&x, 2.0)?, -1.0)?;
-    let d = nets.dpt.forward(ctx, &x)?;
+    let n = x.shape()[0];
+    let d = if ctx.grad_enabled.get() && x.requires_grad() && n > 1 {
+        let parts = (0..n)
+            .map(|i| {
+                let dpt = nets.dpt.clone();
+                let xi = ctx.narrow(&x, 0, i, 1)?;
+                let mut out =
+                    ctx.checkpoint(&[xi], move |ctx, xs| Ok(vec![dpt.forward(ctx, &xs[0])?]))?;
+                Ok(out.remove(0))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        ctx.concat(&parts.iter().collect::<Vec<_>>(), 0)?
+    } else {
+        nets.dpt.forward(ctx, &x)?
+    };
     let (n, dh, dw) = (d.shape()[0], d.shape()[1], d.shape()[2]);
     if (dh, dw) == (oh, ow) {
         return Ok(d);

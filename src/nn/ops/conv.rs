@@ -121,28 +121,7 @@ impl Ctx {
         Ok(dx)
     }
 
-    /// Rows (c, ky, kx) × columns (oy, ox) of every receptive field, per sample.
-    fn im2col(
-        &self,
-        x: &Tensor,
-        k: (usize, usize),
-        o: (usize, usize),
-        p: Conv2d,
-    ) -> Result<Tensor> {
-        let col = self.im2col_raw(x, k, o, p)?;
-        let in_shape = x.shape().to_vec();
-        Ok(self.record1(
-            "im2col",
-            &[x],
-            col,
-            Box::new(move |ctx, g, _| {
-                let g = g[0].as_ref().expect("one output");
-                Ok(vec![Some(ctx.col2im_raw(g, &in_shape, k, o, p)?)])
-            }),
-        ))
-    }
-
-    /// The adjoint of [`Ctx::im2col`]: sums columns back onto an image of `in_shape`.
+    /// The adjoint of im2col: sums columns back onto an image of `in_shape`.
     fn col2im(
         &self,
         col: &Tensor,
@@ -368,11 +347,44 @@ impl Ctx {
         let g = p.groups;
         debug_assert_eq!(cg * g, c);
         let x = self.f32_of(x)?;
-        let col = self.im2col(&x, (kh, kw), (oh, ow), p)?;
-        let col = self.reshape(&col, &[n, g, cg * kh * kw, oh * ow])?;
-        let wm = self.reshape(weight, &[g, oc / g, cg * kh * kw])?;
-        let y = self.matmul(&wm, &col)?;
-        let y = self.reshape(&y, &[n, oc, oh, ow])?;
+        let (k, o, kk, cols) = ((kh, kw), (oh, ow), cg * kh * kw, oh * ow);
+        let wm = self.reshape(weight, &[g, oc / g, kk])?;
+        let y = {
+            let _ng = self.no_grad();
+            let col = self.reshape(&self.im2col_raw(&x, k, o, p)?, &[n, g, kk, cols])?;
+            self.reshape(&self.matmul(&wm, &col)?, &[n, oc, oh, ow])?
+        };
+        // One node whose backward recomputes the im2col matrix from x instead of keeping it
+        // (k·k times the input: most of a conv network's training memory otherwise). Its
+        // ops are those of im2col → matmul → reshape's own backward, so the gradients are
+        // the same bits.
+        let (gx, gw) = (x.requires_grad(), wm.requires_grad());
+        let (xd, wd) = (x.detach(), wm.detach());
+        let y = self.record1(
+            "conv2d",
+            &[&x, &wm],
+            y,
+            Box::new(move |ctx, gr, _| {
+                let gy = gr[0].as_ref().expect("one output");
+                let gy = ctx.reshape(gy, &[n, g, oc / g, cols])?;
+                let col = ctx.reshape(&ctx.im2col_raw(&xd, k, o, p)?, &[n, g, kk, cols])?;
+                let dw = match gw {
+                    true => Some(ctx.sum_to(&ctx.matmul_t(&gy, &col, false, true)?, wd.shape())?),
+                    false => None,
+                };
+                drop(col);
+                let dx = match gx {
+                    true => {
+                        let dcol =
+                            ctx.sum_to(&ctx.matmul_t(&wd, &gy, true, false)?, &[n, g, kk, cols])?;
+                        let dcol = ctx.reshape(&dcol, &[n, c * kh * kw, cols])?;
+                        Some(ctx.col2im_raw(&dcol, xd.shape(), k, o, p)?)
+                    }
+                    false => None,
+                };
+                Ok(vec![dx, dw])
+            }),
+        );
         self.add_channel_bias(y, bias)
     }
 }
