@@ -265,15 +265,16 @@ fn tiny_step(gpu: &Gpu, ctx: &Ctx, g: &GsdRender, rast: &Rasterizer, runs: usize
     }
 }
 
-/// Device bytes `f` needs beyond what is live before it: the pool is trimmed first and keeps
-/// every buffer it hands out, so live + free afterwards is the high-water mark.
+/// Tensor bytes `f` needs beyond what is live before it: the most that was live at once
+/// (the pool's free lists, which keep one buffer per size class ever used, are left out:
+/// at full size im2col buffers are capped by `conv_col_bytes` while at the measured sizes
+/// they are not, so the free lists do not extrapolate).
 fn extra_bytes(ctx: &Ctx, f: impl FnOnce()) -> u64 {
     ctx.trim_pool();
     let base = ctx.pool_stats().live_bytes;
     f();
     ctx.sync();
-    let s = ctx.pool_stats();
-    (s.live_bytes + s.free_bytes).saturating_sub(base)
+    ctx.pool_stats().peak_live_bytes.saturating_sub(base)
 }
 
 /// The line a + b·x through two measured (x, bytes) points, at x.

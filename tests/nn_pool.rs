@@ -113,7 +113,15 @@ fn trim_pool_waits_for_recorded_dispatches() {
     drop(a);
     ctx.trim_pool();
     assert_eq!(ctx.to_vec(&b), [2.0, 3.0, 4.0, 5.0]);
-    assert_eq!(ctx.pool_stats().free_bytes, 0);
+    let s = ctx.pool_stats();
+    assert_eq!(s.free_bytes, 0);
+    // the live peak restarts at the trim and then follows new allocations
+    assert_eq!(s.peak_live_bytes, s.live_bytes);
+    let c = ctx.add_scalar(&b, 1.0).unwrap();
+    drop(c);
+    let t = ctx.pool_stats();
+    assert_eq!(t.peak_live_bytes, s.live_bytes + 16);
+    assert_eq!(t.live_bytes, s.live_bytes);
 }
 
 /// Op kinds are phases only under start_profile_ops: a conv is its im2col (conv) around a

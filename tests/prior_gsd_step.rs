@@ -708,7 +708,11 @@ fn dpt_depth_per_picture_checkpoints_match_the_batch() {
     let g = host(ctx, ctx.backward(&loss).unwrap().get(&x).unwrap());
     let per = 3 * H * W;
     for i in 0..F {
-        let xi = ctx.narrow(&sc.frames, 0, i, 1).unwrap().detach().with_grad();
+        let xi = ctx
+            .narrow(&sc.frames, 0, i, 1)
+            .unwrap()
+            .detach()
+            .with_grad();
         let di = dpt_depth(ctx, &sc.nets, &xi, H, W).unwrap();
         let pi = ctx.narrow(&proj, 0, i, 1).unwrap();
         let li = ctx.sum_all(&ctx.mul(&di, &pi).unwrap()).unwrap();

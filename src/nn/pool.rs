@@ -20,6 +20,9 @@ pub struct PoolStats {
     pub live_bytes: u64,
     /// Bytes in buffers waiting on free lists.
     pub free_bytes: u64,
+    /// The most `live_bytes` has been since the pool was made or last trimmed: the tensor
+    /// memory a computation needed, without the free lists' size-class fragmentation.
+    pub peak_live_bytes: u64,
 }
 
 pub struct Pool {
@@ -81,6 +84,7 @@ impl Pool {
             }
         };
         s.live_bytes += class;
+        s.peak_live_bytes = s.peak_live_bytes.max(s.live_bytes);
         self.stats.set(s);
         PooledBuf {
             buf: Some(buf),
@@ -89,9 +93,10 @@ impl Pool {
         }
     }
 
-    /// Destroys every buffer on the free lists.
+    /// Destroys every buffer on the free lists; the live peak restarts from the live bytes.
     pub fn trim(&self) {
         let mut s = self.stats.get();
+        s.peak_live_bytes = s.live_bytes;
         for (_, v) in self.free.borrow_mut().drain() {
             for b in v {
                 b.destroy();

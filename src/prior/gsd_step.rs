@@ -86,10 +86,13 @@ pub struct GsdSettings {
     pub motion_bucket_id: u32,
     pub noise_aug_strength: f64,
     /// Frames per VAE encoder pass (activation checkpointing per chunk; values do not depend
-    /// on it): 4.
+    /// on it: the encoder is per frame): 1, so the encoder's backward holds one frame's
+    /// activations (~5 GiB at 512×384, `cargo bench --bench gsd`'s plan).
     pub encode_chunk: usize,
-    /// Frames decoded jointly by the temporal decoder (the pipeline's `decode_chunk_size`;
-    /// changes values when below the frame count): 14, img2vid's frame count.
+    /// Frames decoded jointly by the temporal decoder in the guidance and the previews (the
+    /// pipeline's `decode_chunk_size`; changes values when below the frame count): 2. Its
+    /// backward needs ~4.2 GiB per frame of a chunk at 512×384 (the plan), so the joint
+    /// decode of 14 frames (59 GiB) cannot fit a 24 GB GPU; 2 leaves the step at ~16 GiB.
     pub decode_chunk: usize,
 }
 
@@ -114,8 +117,8 @@ impl Default for GsdSettings {
             fps: c.fps,
             motion_bucket_id: c.motion_bucket_id,
             noise_aug_strength: c.noise_aug_strength,
-            encode_chunk: 4,
-            decode_chunk: 14,
+            encode_chunk: 1,
+            decode_chunk: 2,
         }
     }
 }
