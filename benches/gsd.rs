@@ -290,20 +290,9 @@ fn mib(b: u64) -> u64 {
 /// Σ (x ⊙ a fixed pseudo-random projection), the scalar each measured backward starts from.
 fn projected(ctx: &Ctx, x: &Tensor) -> Tensor {
     let p = ctx
-        .from_slice(&noise(x.numel(), 9), x.shape())
+        .from_slice(&values(x.numel(), 9), x.shape())
         .expect("projection");
     ctx.sum_all(&ctx.mul(x, &p).unwrap()).unwrap()
-}
-
-/// Seeded values in [-0.5, 0.5).
-fn noise(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
-            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        })
-        .collect()
 }
 
 /// The full-size step at the defaults (img2vid's 14 frames; LLFF's 504×378 at long side
@@ -409,9 +398,9 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
         let bytes = extra_bytes(ctx, || {
             let _ng = ctx.no_grad();
             let x = ctx
-                .from_slice(&noise(fr * 8 * side * side, 1), &[1, fr, 8, side, side])
+                .from_slice(&values(fr * 8 * side * side, 1), &[1, fr, 8, side, side])
                 .unwrap();
-            let c = ctx.from_slice(&noise(dc, 2), &[1, 1, dc]).unwrap();
+            let c = ctx.from_slice(&values(dc, 2), &[1, 1, dc]).unwrap();
             drop(
                 unet.forward(ctx, &x, &[0.4], &c, &[6.0, 127.0, 0.02])
                     .unwrap(),
@@ -427,7 +416,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     let enc_at = |side: usize| {
         let bytes = extra_bytes(ctx, || {
             let x = ctx
-                .from_slice(&noise(3 * side * side, 3), &[1, 3, side, side])
+                .from_slice(&values(3 * side * side, 3), &[1, 3, side, side])
                 .unwrap()
                 .with_grad();
             let post = vae.encode_checkpointed(ctx, &x, s.encode_chunk).unwrap();
@@ -441,7 +430,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     let dec_at = |side: usize| {
         let bytes = extra_bytes(ctx, || {
             let z = ctx
-                .from_slice(&noise(2 * 4 * side * side, 4), &[2, 4, side, side])
+                .from_slice(&values(2 * 4 * side * side, 4), &[2, 4, side, side])
                 .unwrap()
                 .with_grad();
             let x = vae
@@ -463,7 +452,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     let dpt_at = |(pw, ph): (usize, usize)| {
         let bytes = extra_bytes(ctx, || {
             let x = ctx
-                .from_slice(&noise(3 * pw * ph, 5), &[1, 3, ph, pw])
+                .from_slice(&values(3 * pw * ph, 5), &[1, 3, ph, pw])
                 .unwrap()
                 .with_grad();
             let d = dpt.forward(ctx, &x).unwrap();
@@ -480,7 +469,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     let side = dino_c.image_size;
     let dino_plan = extra_bytes(ctx, || {
         let x = ctx
-            .from_slice(&noise(3 * side * side, 6), &[1, 3, side, side])
+            .from_slice(&values(3 * side * side, 6), &[1, 3, side, side])
             .unwrap()
             .with_grad();
         let y = dino.forward(ctx, &x).unwrap();

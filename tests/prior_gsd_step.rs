@@ -295,6 +295,11 @@ fn guided() -> GsdSettings {
         inversion_steps: 1,
         tau: 40,
         t_min: 50,
+        // all F frames decoded jointly, so that every latent reaches frame s's DINO energy
+        // (with pairs, half of a random direction does not, and the finite difference of
+        // the smaller derivative drowns in f32 rounding); the chunked decode's gradient is
+        // checked against torch in tests/nets_svd_vae.rs
+        decode_chunk: F,
         ..GsdSettings::default()
     }
 }

@@ -206,6 +206,8 @@ fn missing_networks_fail_before_the_run_folder_exists() {
             "gsd",
             "--iters",
             "20",
+            "--set",
+            "gsd.from_step=10",
         ])
         .arg("--out")
         .arg(&out)
