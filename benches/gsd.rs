@@ -33,8 +33,11 @@ use gsd::train::gsd::GsdConfig;
 use std::sync::Arc;
 use std::time::Instant;
 
+#[path = "common/seeded.rs"]
+mod seeded;
 #[path = "common/svd_plan.rs"]
 mod svd_plan;
+use seeded::values;
 use svd_plan::*;
 
 const FRAMES: usize = 4;

@@ -12,15 +12,9 @@ use gsd::nn::{Conv2d, Ctx, CtxOptions, GemmTile, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
 
-fn values(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
-            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        })
-        .collect()
-}
+#[path = "common/seeded.rs"]
+mod seeded;
+use seeded::values;
 
 fn runs() -> usize {
     std::env::var("NN_BENCH_RUNS")

@@ -38,8 +38,11 @@ use gsd::nn::{Ctx, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
 
+#[path = "common/seeded.rs"]
+mod seeded;
 #[path = "common/svd_plan.rs"]
 mod svd_plan;
+use seeded::values;
 use svd_plan::*;
 
 /// Frames of the VAE cases.

@@ -1,7 +1,7 @@
 //! Shared by the SVD and GSD benches: FLOPs of one call of each SVD network counted from the
 //! shapes (convs, linears and the attention products, 2 per multiply-add; norms, activations
 //! and copies not counted), the UNet's weight bytes and planned no-grad peak, and the
-//! published configs, and the seeded inputs both use.
+//! published configs.
 #![allow(dead_code)]
 
 use gsd::nets::svd_unet::{UNetSpatioTemporalConditionModel, UNetSpatioTemporalConfig};
@@ -9,17 +9,6 @@ use gsd::nets::svd_vae::AutoencoderKLTemporalDecoderConfig;
 use gsd::nets::vit::ViTConfig;
 use gsd::nets::{ClipVisionConfig, DPTConfig, Weights};
 use gsd::nn::Ctx;
-
-/// Seeded values in [-0.5, 0.5).
-pub fn values(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
-            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        })
-        .collect()
-}
 
 /// FLOPs of one UNet call on [B, F, C, h, w], walking the blocks as the model builds them.
 pub struct Count {
