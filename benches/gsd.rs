@@ -290,12 +290,17 @@ fn mib(b: u64) -> u64 {
     b >> 20
 }
 
-/// Σ (x ⊙ a fixed pseudo-random projection), the scalar each measured backward starts from.
-fn projected(ctx: &Ctx, x: &Tensor) -> Tensor {
-    let p = ctx
-        .from_slice(&values(x.numel(), 9), x.shape())
-        .expect("projection");
-    ctx.sum_all(&ctx.mul(x, &p).unwrap()).unwrap()
+/// [`extra_bytes`] of `net` on a seeded input of `shape` that requires its gradient, and
+/// the backward of a fixed pseudo-random projection of the output.
+fn grad_bytes(ctx: &Ctx, shape: &[usize], net: impl Fn(&Tensor) -> Tensor) -> u64 {
+    extra_bytes(ctx, || {
+        let n = shape.iter().product();
+        let x = ctx.from_slice(&values(n, 3), shape).unwrap().with_grad();
+        let y = net(&x);
+        let p = ctx.from_slice(&values(y.numel(), 9), y.shape()).unwrap();
+        let loss = ctx.sum_all(&ctx.mul(&y, &p).unwrap()).unwrap();
+        drop(ctx.backward(&loss).unwrap());
+    })
 }
 
 /// The full-size step at the defaults (img2vid's 14 frames; LLFF's 504×378 at long side
@@ -417,13 +422,10 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     // VAE encoder with its input gradient (checkpointed chunks): 1 frame of 32² and 64² px
     let vae = AutoencoderKLTemporalDecoder::new(ctx, &vae_c, &rw(12)).unwrap();
     let enc_at = |side: usize| {
-        let bytes = extra_bytes(ctx, || {
-            let x = ctx
-                .from_slice(&values(3 * side * side, 3), &[1, 3, side, side])
+        let bytes = grad_bytes(ctx, &[1, 3, side, side], |x| {
+            vae.encode_checkpointed(ctx, x, s.encode_chunk)
                 .unwrap()
-                .with_grad();
-            let post = vae.encode_checkpointed(ctx, &x, s.encode_chunk).unwrap();
-            drop(ctx.backward(&projected(ctx, &post.mean)).unwrap());
+                .mean
         });
         (side * side, bytes)
     };
@@ -431,15 +433,9 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     let enc_plan = extrapolate(enc_pts, s.encode_chunk.min(f) * h * w);
     // temporal decoder with its latent gradient: 2 frames of 4×4 and 8×8 latents
     let dec_at = |side: usize| {
-        let bytes = extra_bytes(ctx, || {
-            let z = ctx
-                .from_slice(&values(2 * 4 * side * side, 4), &[2, 4, side, side])
+        let bytes = grad_bytes(ctx, &[2, 4, side, side], |z| {
+            vae.decode_chunked_checkpointed(ctx, z, s.decode_chunk)
                 .unwrap()
-                .with_grad();
-            let x = vae
-                .decode_chunked_checkpointed(ctx, &z, s.decode_chunk)
-                .unwrap();
-            drop(ctx.backward(&projected(ctx, &x)).unwrap());
         });
         (2 * 64 * side * side, bytes)
     };
@@ -453,14 +449,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     // DPT with its input gradient, 1 frame of 128×96 and 256×192 px; DINO at its 224
     let dpt = DptForDepthEstimation::new(ctx, &dpt_c, &rw(13)).unwrap();
     let dpt_at = |(pw, ph): (usize, usize)| {
-        let bytes = extra_bytes(ctx, || {
-            let x = ctx
-                .from_slice(&values(3 * pw * ph, 5), &[1, 3, ph, pw])
-                .unwrap()
-                .with_grad();
-            let d = dpt.forward(ctx, &x).unwrap();
-            drop(ctx.backward(&projected(ctx, &d)).unwrap());
-        });
+        let bytes = grad_bytes(ctx, &[1, 3, ph, pw], |x| dpt.forward(ctx, x).unwrap());
         (pw * ph, bytes)
     };
     let dpt_pts = [dpt_at((128, 96)), dpt_at((256, 192))];
@@ -470,14 +459,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     drop(dpt);
     let dino = ViTModel::new(ctx, &dino_c, &rw(14)).unwrap();
     let side = dino_c.image_size;
-    let dino_plan = extra_bytes(ctx, || {
-        let x = ctx
-            .from_slice(&values(3 * side * side, 6), &[1, 3, side, side])
-            .unwrap()
-            .with_grad();
-        let y = dino.forward(ctx, &x).unwrap();
-        drop(ctx.backward(&projected(ctx, &y)).unwrap());
-    });
+    let dino_plan = grad_bytes(ctx, &[1, 3, side, side], |x| dino.forward(ctx, x).unwrap());
     drop((dino, grad_enabled));
     let pts =
         |p: [(usize, u64); 2]| format!("{}@{} {}@{}", mib(p[0].1), p[0].0, mib(p[1].1), p[1].0);

@@ -356,8 +356,8 @@ impl Ctx {
         };
         // One node whose backward recomputes the im2col matrix from x instead of keeping it
         // (k·k times the input: most of a conv network's training memory otherwise). Its
-        // ops are those of im2col → matmul → reshape's own backward, so the gradients are
-        // the same bits.
+        // backward runs the kernels the composed im2col → matmul → reshape graph ran, in the
+        // same order.
         let (gx, gw) = (x.requires_grad(), wm.requires_grad());
         let (xd, wd) = (x.detach(), wm.detach());
         let y = self.record1(
