@@ -86,3 +86,79 @@ fn col2im(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
     dst[i] = s;
 }
+
+// Pixel-major im2col for groups = 1: col is [N·OH·OW][C·KH·KW], one row per output pixel
+// with columns ordered (c, ky, kx) as the weight [OC, C, KH, KW] is, so conv2d is the GEMM
+// col · Wᵀ with the weight as the right-hand operand (f16 weights stay f16, and the pixel
+// count, usually the larger side, is the row count). One invocation per (n, pixel, c) writes
+// its KH·KW contiguous taps.
+@compute @workgroup_size(64)
+fn im2col_px(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.x + wid.y * nwg.x) * 64u + lid;
+    if i >= p.dil.z {
+        return;
+    }
+    let c = i % p.input.y;
+    let px = i / p.input.y;
+    let ox = px % p.kernel.w;
+    let oy = (px / p.kernel.w) % p.kernel.z;
+    let n = px / (p.kernel.w * p.kernel.z);
+    var out = i * p.kernel.x * p.kernel.y;
+    let plane = (n * p.input.y + c) * p.input.z;
+    for (var ky = 0u; ky < p.kernel.x; ky++) {
+        let iy = i32(oy * p.sp.x + ky * p.dil.x) - i32(p.sp.z);
+        let y_ok = iy >= 0 && iy < i32(p.input.z);
+        let src_row = (plane + u32(max(iy, 0))) * p.input.w;
+        for (var kx = 0u; kx < p.kernel.y; kx++) {
+            let ix = i32(ox * p.sp.y + kx * p.dil.y) - i32(p.sp.w);
+            var v = 0.0;
+            if y_ok && ix >= 0 && ix < i32(p.input.w) {
+                v = src[src_row + u32(ix)];
+            }
+            dst[out] = v;
+            out += 1u;
+        }
+    }
+}
+
+// The adjoint of im2col_px: dx[n, c, y, x] = Σ over taps (ky, kx) that read (y, x) of
+// dcol[(n, oy, ox), (c, ky, kx)].
+@compute @workgroup_size(256)
+fn col2im_px(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.x + wid.y * nwg.x) * 256u + lid;
+    if i >= p.dil.z {
+        return;
+    }
+    let x = i % p.input.w;
+    let y = (i / p.input.w) % p.input.z;
+    let c = (i / (p.input.w * p.input.z)) % p.input.y;
+    let n = i / (p.input.w * p.input.z * p.input.y);
+    let kk = p.kernel.x * p.kernel.y;
+    let row_len = p.input.y * kk;
+    var s = 0.0;
+    for (var ky = 0u; ky < p.kernel.x; ky++) {
+        let ty = i32(y + p.sp.z) - i32(ky * p.dil.x);
+        if ty < 0 || ty % i32(p.sp.x) != 0 {
+            continue;
+        }
+        let oy = u32(ty) / p.sp.x;
+        if oy >= p.kernel.z {
+            continue;
+        }
+        for (var kx = 0u; kx < p.kernel.y; kx++) {
+            let tx = i32(x + p.sp.w) - i32(kx * p.dil.y);
+            if tx < 0 || tx % i32(p.sp.y) != 0 {
+                continue;
+            }
+            let ox = u32(tx) / p.sp.y;
+            if ox >= p.kernel.w {
+                continue;
+            }
+            let px = (n * p.kernel.z + oy) * p.kernel.w + ox;
+            s += src[px * row_len + c * kk + ky * p.kernel.y + kx];
+        }
+    }
+    dst[i] = s;
+}

@@ -77,6 +77,7 @@ impl Ctx {
         }
     }
 
+    /// The channel-major column matrix [N, C·KH·KW, OH·OW] of x.
     fn im2col_raw(
         &self,
         x: &Tensor,
@@ -90,19 +91,56 @@ impl Ctx {
             .check_binding("conv2d im2col buffer", col.storage().size())?;
         // one invocation per output row run (n, c, ky, kx, oy)
         let runs = s[0] * s[1] * k.0 * k.1 * o.0;
-        let params = conv_params(s, k, o, p, runs);
-        let kern = self.kernel("nn/conv", "im2col", || CONV.to_string());
+        self.im2col_dispatch("im2col", x, &col, k, o, p, runs)?;
+        Ok(col)
+    }
+
+    /// The pixel-major column matrix [N·OH·OW, C·KH·KW] of x (the rows of a groups = 1
+    /// conv's GEMM).
+    fn im2col_px_raw(
+        &self,
+        x: &Tensor,
+        k: (usize, usize),
+        o: (usize, usize),
+        p: Conv2d,
+    ) -> Result<Tensor> {
+        let s = x.shape();
+        let col = self.empty(&[s[0] * o.0 * o.1, s[1] * k.0 * k.1])?;
+        self.gpu
+            .check_binding("conv2d im2col buffer", col.storage().size())?;
+        // one invocation per (n, pixel, c)
+        let items = s[0] * o.0 * o.1 * s[1];
+        self.im2col_dispatch("im2col_px", x, &col, k, o, p, items)?;
+        Ok(col)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn im2col_dispatch(
+        &self,
+        entry: &str,
+        x: &Tensor,
+        col: &Tensor,
+        k: (usize, usize),
+        o: (usize, usize),
+        p: Conv2d,
+        items: usize,
+    ) -> Result<()> {
+        let params = conv_params(x.shape(), k, o, p, items);
+        let kern = self.kernel("nn/conv", entry, || CONV.to_string());
         self.dispatch(
             &kern,
             &params,
             &[(1, x.buffer()), (2, col.buffer())],
-            groups(runs, 64),
+            groups(items, 64),
         );
-        Ok(col)
+        Ok(())
     }
 
+    /// The adjoint of [`Ctx::im2col_raw`] (`entry` "col2im") or of
+    /// [`Ctx::im2col_px_raw`] ("col2im_px").
     fn col2im_raw(
         &self,
+        entry: &str,
         col: &Tensor,
         in_shape: &[usize],
         k: (usize, usize),
@@ -111,7 +149,7 @@ impl Ctx {
     ) -> Result<Tensor> {
         let dx = self.empty(in_shape)?;
         let params = conv_params(in_shape, k, o, p, dx.numel());
-        let kern = self.kernel("nn/conv", "col2im", || CONV.to_string());
+        let kern = self.kernel("nn/conv", entry, || CONV.to_string());
         self.dispatch(
             &kern,
             &params,
@@ -130,7 +168,7 @@ impl Ctx {
         o: (usize, usize),
         p: Conv2d,
     ) -> Result<Tensor> {
-        let dx = self.col2im_raw(col, in_shape, k, o, p)?;
+        let dx = self.col2im_raw("col2im", col, in_shape, k, o, p)?;
         Ok(self.record1(
             "col2im",
             &[col],
@@ -335,6 +373,92 @@ impl Ctx {
         weight: &Tensor,
         bias: Option<&Tensor>,
         p: Conv2d,
+        o: (usize, usize),
+    ) -> Result<Tensor> {
+        if p.groups == 1 {
+            return self.conv2d_px(x, weight, bias, p, o);
+        }
+        self.conv2d_grouped(x, weight, bias, p, o)
+    }
+
+    /// A groups = 1 conv as the GEMM col · Wᵀ + bias over the pixel-major column matrix:
+    /// the weight is the right-hand operand, read as stored (f16 stays f16), and the rows
+    /// are all N·OH·OW output pixels, so the deep levels' few pixels per sample still fill
+    /// the GEMM's row tiles. The [N·OH·OW, OC] product is then permuted to NCHW.
+    fn conv2d_px(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        p: Conv2d,
+        (oh, ow): (usize, usize),
+    ) -> Result<Tensor> {
+        let n = x.shape()[0];
+        let (oc, c, kh, kw) = (
+            weight.shape()[0],
+            weight.shape()[1],
+            weight.shape()[2],
+            weight.shape()[3],
+        );
+        let x = self.f32_of(x)?;
+        let bias = bias.map(|b| self.f32_of(b)).transpose()?;
+        let (k, o, kk, cols) = ((kh, kw), (oh, ow), c * kh * kw, oh * ow);
+        let w2 = self.reshape(weight, &[oc, kk])?;
+        let y = {
+            let _ng = self.no_grad();
+            let col = self.im2col_px_raw(&x, k, o, p)?;
+            let y2 = self.gemm(&col, &w2, false, true, bias.as_ref())?;
+            drop(col);
+            let y2 = self.reshape(&y2, &[n, cols, oc])?;
+            self.reshape(&self.permute(&y2, &[0, 2, 1])?, &[n, oc, oh, ow])?
+        };
+        // One node whose backward recomputes the column matrix from x instead of keeping it
+        // (k·k times the input: most of a conv network's training memory otherwise).
+        let (gx, gw) = (x.requires_grad(), w2.requires_grad());
+        let gb = bias.as_ref().is_some_and(|b| b.requires_grad());
+        let (xd, wd) = (x.detach(), w2.detach());
+        let mut inputs = vec![&x, &w2];
+        if let Some(b) = &bias {
+            inputs.push(b);
+        }
+        Ok(self.record1(
+            "conv2d",
+            &inputs,
+            y,
+            Box::new(move |ctx, gr, _| {
+                let gy = gr[0].as_ref().expect("one output");
+                let gy = ctx.reshape(gy, &[n, oc, cols])?;
+                let gy2 = ctx.reshape(&ctx.permute(&gy, &[0, 2, 1])?, &[n * cols, oc])?;
+                let dw = match gw {
+                    true => {
+                        let col = ctx.im2col_px_raw(&xd, k, o, p)?;
+                        Some(ctx.gemm(&gy2, &col, true, false, None)?)
+                    }
+                    false => None,
+                };
+                let dx = match gx {
+                    true => {
+                        let dcol = ctx.gemm(&gy2, &wd, false, false, None)?;
+                        Some(ctx.col2im_raw("col2im_px", &dcol, xd.shape(), k, o, p)?)
+                    }
+                    false => None,
+                };
+                let db = match gb {
+                    true => Some(ctx.sum(&gy2, &[0], false)?),
+                    false => None,
+                };
+                Ok(vec![dx, dw, db])
+            }),
+        ))
+    }
+
+    /// A grouped conv: per group, W_g · col_g over the channel-major column matrix.
+    fn conv2d_grouped(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        p: Conv2d,
         (oh, ow): (usize, usize),
     ) -> Result<Tensor> {
         let (n, c) = (x.shape()[0], x.shape()[1]);
@@ -378,7 +502,7 @@ impl Ctx {
                         let dcol =
                             ctx.sum_to(&ctx.matmul_t(&wd, &gy, true, false)?, &[n, g, kk, cols])?;
                         let dcol = ctx.reshape(&dcol, &[n, c * kh * kw, cols])?;
-                        Some(ctx.col2im_raw(&dcol, xd.shape(), k, o, p)?)
+                        Some(ctx.col2im_raw("col2im", &dcol, xd.shape(), k, o, p)?)
                     }
                     false => None,
                 };

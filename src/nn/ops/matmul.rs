@@ -392,7 +392,7 @@ impl Ctx {
     }
 
     /// The GEMM itself, unrecorded; `a` must be f32.
-    fn gemm(
+    pub(super) fn gemm(
         &self,
         a: &Tensor,
         b: &Tensor,
