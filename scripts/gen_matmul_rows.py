@@ -49,7 +49,7 @@ struct Params {{
     _pad: vec2<u32>,
 }}
 
-@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<storage, read> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b: array<vec4<BT>>;
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
@@ -107,6 +107,11 @@ fn matmul_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     let n = tn * BN + lid * 4u * W;
     let r = lane & 7u;
     let g = lane & ~7u;
+    // a subgroup whose columns all lie past N has nothing to store, and shuffles stay
+    // within a subgroup, so it stops here (N = 320 fills 1.25 column tiles of BN = 256)
+    if subgroupMin(n) >= p.n {{
+        return;
+    }}
 """)
 for i in range(TM):
     for v in range(W):

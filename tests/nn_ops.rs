@@ -271,12 +271,23 @@ fn f16_tensor_reads_back_and_casts() {
 
 #[test]
 fn binary_ops_broadcast() {
-    let ctx = ctx();
-    let shapes: [(&[usize], &[usize]); 4] = [
+    for ctx in both_kernel_sets() {
+        binary_cases(&ctx);
+    }
+}
+
+/// Scalar and vec4 paths: innermost axes of odd and multiple-of-4 sizes, operands that
+/// stride it by 1 or 0, and runs that cross rows.
+fn binary_cases(ctx: &Ctx) {
+    let shapes: [(&[usize], &[usize]); 8] = [
         (&[3, 5], &[3, 5]),
         (&[2, 1, 5], &[3, 1]),
         (&[4], &[2, 3, 4]),
         (&[2, 3, 4], &[]),
+        (&[4, 8], &[4, 8]),
+        (&[2, 3, 8], &[3, 1]),
+        (&[3, 4, 20], &[20]),
+        (&[5, 1, 36], &[5, 3, 1]),
     ];
     type F = fn(f64, f64) -> f64;
     let ops: [(&str, F); 4] = [
@@ -295,7 +306,7 @@ fn binary_ops_broadcast() {
             ][i];
             check(
                 &format!("{name} {sa:?} {sb:?}"),
-                &ctx,
+                ctx,
                 &[sa, sb],
                 (0.5, 2.0),
                 &move |c, x| c.binary(op, &x[0], &x[1]),
@@ -309,7 +320,15 @@ fn binary_ops_broadcast() {
 
 #[test]
 fn unary_ops() {
-    let ctx = ctx();
+    for ctx in both_kernel_sets() {
+        // 201 elements (scalar path) and 132 (vec4 path)
+        for shape in [[3, 67], [4, 33]] {
+            unary_cases(&ctx, &shape);
+        }
+    }
+}
+
+fn unary_cases(ctx: &Ctx, shape: &[usize]) {
     type F = fn(f64) -> f64;
     let cases: [(UnaryOp, F, (f64, f64)); 16] = [
         (UnaryOp::Relu, |x| x.max(0.0), (-2.0, 2.0)),
@@ -335,9 +354,9 @@ fn unary_ops() {
     ];
     for (op, f, range) in cases {
         check(
-            &format!("{op:?}"),
-            &ctx,
-            &[&[3, 67]],
+            &format!("{op:?} {shape:?}"),
+            ctx,
+            &[shape],
             range,
             &move |c, x| c.unary(op, &x[0]),
             &|x| map(&x[0], f),
@@ -387,11 +406,16 @@ fn scalar_ops() {
 
 #[test]
 fn softmax_last_axis() {
-    let ctx = ctx();
+    for ctx in both_kernel_sets() {
+        softmax_last_axis_on(&ctx);
+    }
+}
+
+fn softmax_last_axis_on(ctx: &Ctx) {
     for shape in [&[7usize, 33][..], &[2, 3, 130], &[1, 1]] {
         check(
             &format!("softmax {shape:?}"),
-            &ctx,
+            ctx,
             &[shape],
             (-4.0, 4.0),
             &|c, x| c.softmax(&x[0]),
@@ -404,11 +428,16 @@ fn softmax_last_axis() {
 
 #[test]
 fn layer_norm_affine() {
-    let ctx = ctx();
+    for ctx in both_kernel_sets() {
+        layer_norm_affine_on(&ctx);
+    }
+}
+
+fn layer_norm_affine_on(ctx: &Ctx) {
     let eps = 1e-5;
     check(
         "layer_norm",
-        &ctx,
+        ctx,
         &[&[2, 5, 37], &[37], &[37]],
         (-2.0, 2.0),
         &|c, x| c.layer_norm(&x[0], Some(&x[1]), Some(&x[2]), eps as f32),
@@ -421,7 +450,7 @@ fn layer_norm_affine() {
     );
     check(
         "layer_norm wide",
-        &ctx,
+        ctx,
         &[&[3, 300]],
         (-2.0, 2.0),
         &|c, x| c.layer_norm(&x[0], None, None, eps as f32),
@@ -433,12 +462,17 @@ fn layer_norm_affine() {
 
 #[test]
 fn group_norm_affine() {
-    let ctx = ctx();
+    for ctx in both_kernel_sets() {
+        group_norm_affine_on(&ctx);
+    }
+}
+
+fn group_norm_affine_on(ctx: &Ctx) {
     let eps = 1e-5;
     let (n, c, h, w, groups) = (2, 6, 5, 3, 3);
     check(
         "group_norm",
-        &ctx,
+        ctx,
         &[&[n, c, h, w], &[c], &[c]],
         (-2.0, 2.0),
         &|cx, x| cx.group_norm(&x[0], groups, Some(&x[1]), Some(&x[2]), eps as f32),
@@ -506,10 +540,15 @@ fn sum_and_mean_over_axes() {
 
 #[test]
 fn shape_ops() {
-    let ctx = ctx();
+    for ctx in both_kernel_sets() {
+        shape_ops_on(&ctx);
+    }
+}
+
+fn shape_ops_on(ctx: &Ctx) {
     check(
         "permute",
-        &ctx,
+        ctx,
         &[&[2, 3, 4, 5]],
         (-1.0, 1.0),
         &|c, x| c.permute(&x[0], &[2, 0, 3, 1]),
@@ -519,7 +558,7 @@ fn shape_ops() {
     );
     check(
         "transpose+reshape",
-        &ctx,
+        ctx,
         &[&[3, 4]],
         (-1.0, 1.0),
         &|c, x| c.reshape(&c.transpose(&x[0], 0, 1)?, &[2, 6]),
@@ -529,7 +568,7 @@ fn shape_ops() {
     );
     check(
         "narrow",
-        &ctx,
+        ctx,
         &[&[3, 7, 2]],
         (-1.0, 1.0),
         &|c, x| c.narrow(&x[0], 1, 2, 4),
@@ -547,7 +586,7 @@ fn shape_ops() {
     );
     check(
         "concat",
-        &ctx,
+        ctx,
         &[&[2, 3, 2], &[2, 1, 2], &[2, 4, 2]],
         (-1.0, 1.0),
         &|c, x| c.concat(&[&x[0], &x[1], &x[2]], 1),
@@ -565,7 +604,7 @@ fn shape_ops() {
     );
     check(
         "pad",
-        &ctx,
+        ctx,
         &[&[2, 3]],
         (-1.0, 1.0),
         &|c, x| c.pad(&x[0], &[(1, 0), (2, 1)]),
@@ -583,7 +622,7 @@ fn shape_ops() {
     );
     check(
         "expand",
-        &ctx,
+        ctx,
         &[&[3, 1]],
         (-1.0, 1.0),
         &|c, x| c.expand(&x[0], &[2, 3, 4]),
@@ -593,17 +632,49 @@ fn shape_ops() {
     );
 }
 
+/// The adapter's kernels and the GPU kernels (on lavapipe: the CPU-adapter variants of the
+/// GEMM, row, elementwise and copy kernels, then the ones GPUs get).
+fn both_kernel_sets() -> [Ctx; 2] {
+    let gpu_kernels = CtxOptions {
+        cpu_kernels: false,
+        ..Default::default()
+    };
+    [ctx(), Ctx::with_options(gpu(), gpu_kernels)]
+}
+
+/// Grouped convs (channel-major columns) and groups = 1 (pixel-major columns, the weight
+/// as the GEMM's right operand), with unaligned and aligned GEMM sizes, on the adapter's
+/// kernels and on the GPU kernels.
 #[test]
 fn conv2d_variants() {
-    let ctx = ctx();
     let cases = [
         // (n, c, h, w, oc, k, stride, pad, dil, groups)
         (1, 3, 7, 6, 5, (3, 3), (1, 1), (1, 1), (1, 1), 1),
         (2, 4, 9, 8, 6, (3, 2), (2, 1), (1, 0), (1, 1), 2),
         (2, 2, 8, 7, 3, (3, 3), (1, 2), (2, 1), (2, 1), 1),
         (1, 4, 5, 5, 4, (1, 1), (1, 1), (0, 0), (1, 1), 4),
+        (3, 4, 6, 5, 8, (3, 3), (2, 2), (1, 1), (1, 1), 1),
     ];
-    for (n, c, h, w, oc, k, stride, padding, dilation, groups) in cases {
+    for ctx in both_kernel_sets() {
+        conv2d_cases(&ctx, &cases);
+    }
+}
+
+type ConvCase = (
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    (usize, usize),
+    (usize, usize),
+    (usize, usize),
+    (usize, usize),
+    usize,
+);
+
+fn conv2d_cases(ctx: &Ctx, cases: &[ConvCase]) {
+    for &(n, c, h, w, oc, k, stride, padding, dilation, groups) in cases {
         let p = Conv2d {
             stride,
             padding,
@@ -615,7 +686,7 @@ fn conv2d_variants() {
                 "conv2d {:?}",
                 (n, c, h, w, oc, k, stride, padding, dilation, groups)
             ),
-            &ctx,
+            ctx,
             &[&[n, c, h, w], &[oc, c / groups, k.0, k.1], &[oc]],
             (-1.0, 1.0),
             &move |cx, x| cx.conv2d(&x[0], &x[1], Some(&x[2]), p),

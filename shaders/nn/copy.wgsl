@@ -3,6 +3,8 @@
 // SRC becomes f16 (by text) for the f16 → f32 cast.
 
 alias SRC = f32;
+// Consecutive elements per invocation (see RUN in elementwise.wgsl).
+const RUN: u32 = 1u;
 
 struct Params {
     shape: array<vec4<u32>, 2>,
@@ -18,16 +20,10 @@ struct Params {
 @group(0) @binding(1) var<storage, read> src: array<SRC>;
 @group(0) @binding(2) var<storage, read_write> dst: array<f32>;
 
-@compute @workgroup_size(256)
-fn copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-        @builtin(local_invocation_index) lid: u32) {
-    let i = (wid.x + wid.y * nwg.x) * 256u + lid;
-    if i >= p.n {
-        return;
-    }
+// Offsets into src and dst of element i of the index space.
+fn offsets(i: u32) -> vec2<u32> {
     var rem = i;
-    var oi = p.off_in;
-    var oo = p.off_out;
+    var o = vec2<u32>(p.off_in, p.off_out);
     for (var d = 7i; d >= 0; d--) {
         let q = u32(d) / 4u;
         let r = u32(d) % 4u;
@@ -35,9 +31,32 @@ fn copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         if size > 1u {
             let cd = rem % size;
             rem = rem / size;
-            oi += cd * p.si[q][r];
-            oo += cd * p.so[q][r];
+            o += cd * vec2<u32>(p.si[q][r], p.so[q][r]);
         }
     }
-    dst[oo] = f32(src[oi]);
+    return o;
+}
+
+@compute @workgroup_size(256)
+fn copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) lid: u32) {
+    let i0 = ((wid.x + wid.y * nwg.x) * 256u + lid) * RUN;
+    if i0 >= p.n {
+        return;
+    }
+    let end = min(i0 + RUN, p.n);
+    let size0 = p.shape[1][3];
+    let step = vec2<u32>(p.si[1][3], p.so[1][3]);
+    var o = offsets(i0);
+    var c0 = i0 % size0;
+    for (var i = i0; i < end; i++) {
+        dst[o.y] = f32(src[o.x]);
+        c0 += 1u;
+        if c0 == size0 {
+            c0 = 0u;
+            o = offsets(i + 1u);
+        } else {
+            o += step;
+        }
+    }
 }

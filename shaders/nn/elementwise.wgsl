@@ -17,8 +17,18 @@ struct Params {
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
+// The same buffers as vec4s, for the *4 entry points (no entry point uses both views;
+// buffers are whole multiples of 16 bytes, see nn::pool::size_class).
+@group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> out4: array<vec4<f32>>;
 
 const WG: u32 = 256u;
+// Consecutive elements per invocation: 1 on GPUs (neighbouring invocations touch
+// neighbouring elements); more on CPU adapters (the host sets it), where the index
+// arithmetic (divisions by storage values, scalarised per lane there) is then done once per
+// run and the per-invocation cost is shared.
+const RUN: u32 = 1u;
 
 fn linear_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wid.x + wid.y * nwg.x) * WG + lid;
@@ -55,15 +65,94 @@ fn binary(op: u32, x: f32, y: f32) -> f32 {
 @compute @workgroup_size(256)
 fn binary_op(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_index) lid: u32) {
-    let i = linear_id(wid, nwg, lid);
-    if i >= p.n {
+    let i0 = linear_id(wid, nwg, lid) * RUN;
+    if i0 >= p.n {
         return;
     }
-    var o = vec2<u32>(i, i);
-    if p.plain == 0u {
-        o = offsets(i);
+    let end = min(i0 + RUN, p.n);
+    if p.plain != 0u {
+        for (var i = i0; i < end; i++) {
+            out[i] = binary(p.op, a[i], b[i]);
+        }
+        return;
     }
-    out[i] = binary(p.op, a[o.x], b[o.y]);
+    // along the innermost axis the offsets advance by its strides; past its end they are
+    // recomputed
+    let size0 = p.shape[1][3];
+    let step = vec2<u32>(p.sa[1][3], p.sb[1][3]);
+    var o = offsets(i0);
+    var c0 = i0 % size0;
+    for (var i = i0; i < end; i++) {
+        out[i] = binary(p.op, a[o.x], b[o.y]);
+        c0 += 1u;
+        if c0 == size0 {
+            c0 = 0u;
+            o = offsets(i + 1u);
+        } else {
+            o += step;
+        }
+    }
+}
+
+fn binary4(op: u32, x: vec4<f32>, y: vec4<f32>) -> vec4<f32> {
+    switch op {
+        case 0u: { return x + y; }
+        case 1u: { return x - y; }
+        case 2u: { return x * y; }
+        case 3u: { return x / y; }
+        case 4u: { return max(x, y); }
+        default: { return min(x, y); }
+    }
+}
+
+// Four consecutive elements of an operand from element offset o: the vec4 there when the
+// innermost stride s is 1 (o is then a multiple of 4), o's element four times when it is 0.
+fn load_a4(o: u32, s: u32) -> vec4<f32> {
+    if s == 1u {
+        return a4[o >> 2u];
+    }
+    return vec4<f32>(a4[o >> 2u][o & 3u]);
+}
+
+fn load_b4(o: u32, s: u32) -> vec4<f32> {
+    if s == 1u {
+        return b4[o >> 2u];
+    }
+    return vec4<f32>(b4[o >> 2u][o & 3u]);
+}
+
+// binary_op four elements at a time (CPU adapters gather each load lane by lane, a vec4 for
+// the price of a scalar): the innermost axis has a multiple of 4 elements and each operand
+// strides it by 1 (other strides multiples of 4) or 0 (the host checks).
+@compute @workgroup_size(256)
+fn binary_op4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let v0 = linear_id(wid, nwg, lid) * RUN;
+    let n4 = p.n >> 2u;
+    if v0 >= n4 {
+        return;
+    }
+    let end = min(v0 + RUN, n4);
+    if p.plain != 0u {
+        for (var v = v0; v < end; v++) {
+            out4[v] = binary4(p.op, a4[v], b4[v]);
+        }
+        return;
+    }
+    let size0 = p.shape[1][3];
+    let s = vec2<u32>(p.sa[1][3], p.sb[1][3]);
+    var o = offsets(v0 * 4u);
+    var c0 = (v0 * 4u) % size0;
+    for (var v = v0; v < end; v++) {
+        out4[v] = binary4(p.op, load_a4(o.x, s.x), load_b4(o.y, s.y));
+        c0 += 4u;
+        if c0 == size0 {
+            c0 = 0u;
+            o = offsets((v + 1u) * 4u);
+        } else {
+            o += 4u * s;
+        }
+    }
 }
 
 // erf with |error| < 1.2e-7 over all of f32 (two minimax pieces; the outer one goes
@@ -171,30 +260,56 @@ fn unary_grad(op: u32, x: f32) -> f32 {
 @compute @workgroup_size(256)
 fn unary_op(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
             @builtin(local_invocation_index) lid: u32) {
-    let i = linear_id(wid, nwg, lid);
-    if i >= p.n {
-        return;
+    let i0 = linear_id(wid, nwg, lid) * RUN;
+    for (var i = i0; i < min(i0 + RUN, p.n); i++) {
+        out[i] = unary(p.op, a[i]);
     }
-    out[i] = unary(p.op, a[i]);
 }
 
 // out = b * unary'(a): a is the op's input, b the gradient of its output.
 @compute @workgroup_size(256)
 fn unary_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                   @builtin(local_invocation_index) lid: u32) {
-    let i = linear_id(wid, nwg, lid);
-    if i >= p.n {
-        return;
+    let i0 = linear_id(wid, nwg, lid) * RUN;
+    for (var i = i0; i < min(i0 + RUN, p.n); i++) {
+        out[i] = b[i] * unary_grad(p.op, a[i]);
     }
-    out[i] = b[i] * unary_grad(p.op, a[i]);
+}
+
+fn unary4(op: u32, x: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(unary(op, x.x), unary(op, x.y), unary(op, x.z), unary(op, x.w));
+}
+
+fn unary_grad4(op: u32, x: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(
+        unary_grad(op, x.x), unary_grad(op, x.y), unary_grad(op, x.z), unary_grad(op, x.w)
+    );
+}
+
+// unary_op and unary_backward four elements at a time (n a multiple of 4).
+@compute @workgroup_size(256)
+fn unary_op4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let v0 = linear_id(wid, nwg, lid) * RUN;
+    for (var v = v0; v < min(v0 + RUN, p.n >> 2u); v++) {
+        out4[v] = unary4(p.op, a4[v]);
+    }
+}
+
+@compute @workgroup_size(256)
+fn unary_backward4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let v0 = linear_id(wid, nwg, lid) * RUN;
+    for (var v = v0; v < min(v0 + RUN, p.n >> 2u); v++) {
+        out4[v] = b4[v] * unary_grad4(p.op, a4[v]);
+    }
 }
 
 @compute @workgroup_size(256)
 fn fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
         @builtin(local_invocation_index) lid: u32) {
-    let i = linear_id(wid, nwg, lid);
-    if i >= p.n {
-        return;
+    let i0 = linear_id(wid, nwg, lid) * RUN;
+    for (var i = i0; i < min(i0 + RUN, p.n); i++) {
+        out[i] = p.s.x;
     }
-    out[i] = p.s.x;
 }

@@ -91,6 +91,11 @@ fn matmul_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     let n = tn * BN + lid * 4u * W;
     let r = lane & 7u;
     let g = lane & ~7u;
+    // a subgroup whose columns all lie past N has nothing to store, and shuffles stay
+    // within a subgroup, so it stops here (N = 320 fills 1.25 column tiles of BN = 256)
+    if subgroupMin(n) >= p.n {
+        return;
+    }
 
     var c0_0 = vec4<f32>(0.0);
     var c0_1 = vec4<f32>(0.0);

@@ -16,6 +16,10 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> stat: array<f32>;
 
 const WG: u32 = 64u;
+// CPU adapters: the host sets WG to 8 and SG to true, making a workgroup one subgroup whose
+// reductions are subgroup operations; a workgroup barrier costs a switch between every
+// group of lanes there.
+const SG: bool = false;
 var<workgroup> part: array<f32, WG>;
 
 fn row_id(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
@@ -23,6 +27,9 @@ fn row_id(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 }
 
 fn total(v: f32, lid: u32) -> f32 {
+    if SG {
+        return subgroupAdd(v);
+    }
     workgroupBarrier();
     part[lid] = v;
     workgroupBarrier();
@@ -36,6 +43,9 @@ fn total(v: f32, lid: u32) -> f32 {
 }
 
 fn largest(v: f32, lid: u32) -> f32 {
+    if SG {
+        return subgroupMax(v);
+    }
     workgroupBarrier();
     part[lid] = v;
     workgroupBarrier();
@@ -48,7 +58,7 @@ fn largest(v: f32, lid: u32) -> f32 {
     return part[0];
 }
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
            @builtin(local_invocation_index) lid: u32) {
     let row = row_id(wid, nwg);
@@ -72,7 +82,7 @@ fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
 }
 
 // x holds the softmax output, g its gradient: dx = y ⊙ (g − Σ g⊙y).
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn softmax_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                     @builtin(local_invocation_index) lid: u32) {
     let row = row_id(wid, nwg);
@@ -91,7 +101,7 @@ fn softmax_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
 }
 
 // y = (x − mean) / sqrt(var + eps) with the population variance (two passes, for accuracy).
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_index) lid: u32) {
     let row = row_id(wid, nwg);
@@ -121,7 +131,7 @@ fn normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
 
 // x holds the normalised output, g its gradient, stat the row's 1/σ:
 // dx = (g − mean(g) − x ⊙ mean(g ⊙ x)) / σ.
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn normalize_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                       @builtin(local_invocation_index) lid: u32) {
     let row = row_id(wid, nwg);

@@ -122,6 +122,17 @@ impl Ctx {
         self.cpu_kernels && info.device_type == "Cpu" && info.subgroups && info.subgroup_min >= 8
     }
 
+    /// Consecutive elements per invocation of the elementwise and copy kernels
+    /// (`RUN` in elementwise.wgsl): [`super::kernels::CPU_RUN`] with the CPU-adapter
+    /// kernels, else 1.
+    pub(crate) fn elementwise_run(&self) -> usize {
+        if self.cpu_kernels() {
+            super::kernels::CPU_RUN
+        } else {
+            1
+        }
+    }
+
     pub fn pool_stats(&self) -> PoolStats {
         self.pool.stats()
     }

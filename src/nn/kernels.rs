@@ -35,6 +35,26 @@ pub(crate) fn to_f16(src: &str, alias: &str) -> String {
 }
 
 /// Every source as compiled (specialisations included), for validation.
+/// `RUN` of the elementwise and copy kernels on CPU adapters.
+pub(crate) const CPU_RUN: usize = 16;
+
+/// The cache name of a kernel specialised to `RUN` = `run` (`_run{run}` appended unless 1).
+pub(crate) fn run_name(name: &str, run: usize) -> String {
+    match run {
+        1 => name.to_string(),
+        _ => format!("{name}_run{run}"),
+    }
+}
+
+/// `src` with `RUN` = `run`.
+pub(crate) fn run_source(src: &str, run: usize) -> String {
+    set_const(src, "RUN", &format!("{run}u"))
+}
+
+fn with_run(name: &str, src: &str, run: usize) -> (String, String) {
+    (run_name(name, run), run_source(src, run))
+}
+
 pub fn shader_sources() -> Vec<(String, String)> {
     let mut v = vec![
         ("nn/elementwise".to_string(), ELEMENTWISE.to_string()),
@@ -42,6 +62,10 @@ pub fn shader_sources() -> Vec<(String, String)> {
         ("nn/copy_f16".to_string(), to_f16(COPY, "SRC")),
         ("nn/reduce".to_string(), REDUCE.to_string()),
         ("nn/rows".to_string(), ROWS.to_string()),
+        (
+            "nn/rows_sg".to_string(),
+            super::ops::rows::rows_subgroup_source(),
+        ),
         ("nn/conv".to_string(), CONV.to_string()),
         ("nn/pool".to_string(), super::ops::pool::POOL.to_string()),
         ("nn/attention".to_string(), ATTENTION.to_string()),
@@ -50,6 +74,9 @@ pub fn shader_sources() -> Vec<(String, String)> {
             ATTENTION_SG.to_string(),
         ),
     ];
+    v.push(with_run("nn/elementwise", ELEMENTWISE, CPU_RUN));
+    v.push(with_run("nn/copy", COPY, CPU_RUN));
+    v.push(with_run("nn/copy_f16", &to_f16(COPY, "SRC"), CPU_RUN));
     v.extend(super::ops::matmul::variants());
     v
 }

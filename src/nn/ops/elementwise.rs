@@ -2,7 +2,7 @@
 
 use super::{bits, collapse, pad8};
 use crate::nn::ctx::groups;
-use crate::nn::kernels::ELEMENTWISE;
+use crate::nn::kernels::{run_name, run_source, ELEMENTWISE};
 use crate::nn::tensor::{broadcast_shape, broadcast_strides, Tensor};
 use crate::nn::Ctx;
 use anyhow::Result;
@@ -66,9 +66,29 @@ impl UnaryOp {
 
 const WG: usize = 256;
 
+/// Whether a collapsed broadcast (`dims`, one stride list per operand) can run four
+/// elements at a time: an innermost axis of a multiple of 4 that each operand strides by 1
+/// (every other stride a multiple of 4, so that runs start on a vec4) or by 0.
+fn vec4_ok(dims: &[usize], strides: &[Vec<usize>]) -> bool {
+    let Some(&inner) = dims.last() else {
+        return false;
+    };
+    inner.is_multiple_of(4)
+        && strides.iter().all(|s| match s.last() {
+            Some(0) => true,
+            Some(1) => s[..s.len() - 1].iter().all(|v| v.is_multiple_of(4)),
+            _ => false,
+        })
+}
+
 impl Ctx {
-    fn elementwise_kernel(&self, entry: &str) -> wgpu::ComputePipeline {
-        self.kernel("nn/elementwise", entry, || ELEMENTWISE.to_string())
+    /// Kernel `entry` and its workgroup count for `n` items (elements, or vec4s for the
+    /// `*4` entry points).
+    fn elementwise_kernel(&self, entry: &str, n: usize) -> (wgpu::ComputePipeline, u32) {
+        let run = self.elementwise_run();
+        let name = run_name("nn/elementwise", run);
+        let k = self.kernel(&name, entry, || run_source(ELEMENTWISE, run));
+        (k, groups(n.div_ceil(run), WG))
     }
 
     /// `a op b` with numpy broadcasting.
@@ -89,12 +109,14 @@ impl Ctx {
         params.extend(pad8(&st[0], 0)?);
         params.extend(pad8(&st[1], 0)?);
         params.extend([n as u32, op as u32, plain as u32, 0, 0, 0, 0, 0]);
-        let k = self.elementwise_kernel("binary_op");
+        let by4 = vec4_ok(&dims, &st);
+        let entry = if by4 { "binary_op4" } else { "binary_op" };
+        let (k, wgs) = self.elementwise_kernel(entry, if by4 { n / 4 } else { n });
         self.dispatch(
             &k,
             &params,
             &[(1, a.buffer()), (2, b.buffer()), (3, out.buffer())],
-            groups(n, WG),
+            wgs,
         );
         let (ga, gb) = (a.requires_grad(), b.requires_grad());
         let (sa, sb) = (a.shape().to_vec(), b.shape().to_vec());
@@ -178,12 +200,18 @@ impl Ctx {
         let n = x.numel();
         let mut params = vec![0u32; 24];
         params.extend([n as u32, code, 1, 0, bits(s0), bits(s1), 0, 0]);
-        let k = self.elementwise_kernel(entry);
+        let by4 = n.is_multiple_of(4);
+        let entry = if by4 {
+            format!("{entry}4")
+        } else {
+            entry.to_string()
+        };
+        let (k, wgs) = self.elementwise_kernel(&entry, if by4 { n / 4 } else { n });
         let mut bufs = vec![(1, x.buffer()), (3, out.buffer())];
         if let Some(g) = g {
             bufs.push((2, g.buffer()));
         }
-        self.dispatch(&k, &params, &bufs, groups(n, WG));
+        self.dispatch(&k, &params, &bufs, wgs);
     }
 
     /// An f32 tensor with every element `value`.
@@ -192,8 +220,8 @@ impl Ctx {
         let n = out.numel();
         let mut params = vec![0u32; 24];
         params.extend([n as u32, 0, 0, 0, bits(value), 0, 0, 0]);
-        let k = self.elementwise_kernel("fill");
-        self.dispatch(&k, &params, &[(3, out.buffer())], groups(n, WG));
+        let (k, wgs) = self.elementwise_kernel("fill", n);
+        self.dispatch(&k, &params, &[(3, out.buffer())], wgs);
         Ok(out)
     }
 

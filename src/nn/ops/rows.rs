@@ -1,13 +1,23 @@
 //! Last-axis row ops: softmax and normalisation, and the norms built on them.
 
 use super::bits;
-use crate::nn::kernels::ROWS;
+use crate::nn::kernels::{set_const, ROWS};
 use crate::nn::tensor::Tensor;
 use crate::nn::Ctx;
 use anyhow::{ensure, Result};
 
+/// rows.wgsl with workgroups of one 8-lane subgroup (for [`Ctx::cpu_kernels`] adapters,
+/// whose subgroups have at least 8 lanes).
+pub(crate) fn rows_subgroup_source() -> String {
+    set_const(&set_const(ROWS, "WG", "8u"), "SG", "true")
+}
+
 impl Ctx {
+    /// Row kernel `entry`: on CPU adapters the one-subgroup-per-row variant.
     fn rows_kernel(&self, entry: &str) -> wgpu::ComputePipeline {
+        if self.cpu_kernels() {
+            return self.kernel("nn/rows_sg", entry, rows_subgroup_source);
+        }
         self.kernel("nn/rows", entry, || ROWS.to_string())
     }
 

@@ -2,7 +2,7 @@
 
 use super::{collapse, pad8};
 use crate::nn::ctx::groups;
-use crate::nn::kernels::{to_f16, COPY};
+use crate::nn::kernels::{run_name, run_source, to_f16, COPY};
 use crate::nn::tensor::{axis, broadcast_strides, numel, strides, DType, Tensor};
 use crate::nn::Ctx;
 use anyhow::{ensure, Result};
@@ -28,15 +28,18 @@ impl Ctx {
         params.extend(pad8(&st[0], 0)?);
         params.extend(pad8(&st[1], 0)?);
         params.extend([n as u32, c.off_in as u32, c.off_out as u32, 0]);
+        let run = self.elementwise_run();
         let k = match src.dtype() {
-            DType::F32 => self.kernel("nn/copy", "copy", || COPY.to_string()),
-            DType::F16 => self.kernel("nn/copy_f16", "copy", || to_f16(COPY, "SRC")),
+            DType::F32 => self.kernel(&run_name("nn/copy", run), "copy", || run_source(COPY, run)),
+            DType::F16 => self.kernel(&run_name("nn/copy_f16", run), "copy", || {
+                run_source(&to_f16(COPY, "SRC"), run)
+            }),
         };
         self.dispatch(
             &k,
             &params,
             &[(1, src.buffer()), (2, dst.buffer())],
-            groups(n, 256),
+            groups(n.div_ceil(run), 256),
         );
         Ok(())
     }
