@@ -106,23 +106,59 @@ fn gemm_kn(ctx: &Ctx, m: usize, n: usize, k: usize) {
     );
 }
 
-fn conv(ctx: &Ctx, c: usize, size: usize) {
+/// A 3×3 conv c→c over n pictures of size², weights f32 or f16 (as the SVD UNet's are).
+fn conv(ctx: &Ctx, n: usize, c: usize, size: usize, f16: bool) {
     let x = ctx
-        .from_slice(&values(c * size * size, 3), &[1, c, size, size])
+        .from_slice(&values(n * c * size * size, 3), &[n, c, size, size])
         .unwrap();
-    let w = ctx
-        .from_slice(&values(c * c * 9, 4), &[c, c, 3, 3])
-        .unwrap();
+    let wv = values(c * c * 9, 4);
+    let w = if f16 {
+        ctx.weight(&wv, &[c, c, 3, 3]).unwrap()
+    } else {
+        ctx.from_slice(&wv, &[c, c, 3, 3]).unwrap()
+    };
     let p = Conv2d {
         padding: (1, 1),
         ..Default::default()
     };
     let ms = time(ctx, &|| ctx.conv2d(&x, &w, None, p).unwrap());
-    let flops = 2.0 * (c * c * 9 * size * size) as f64;
+    let flops = 2.0 * (n * c * c * 9 * size * size) as f64;
     println!(
-        "nn conv2d 3x3 {c}->{c} {size}x{size} ms={ms:.2} gflops={:.1}",
+        "nn conv2d 3x3 {c}->{c} {n}x{size}x{size} w={:?} ms={ms:.2} gflops={:.1}",
+        w.dtype(),
         flops / ms / 1e6
     );
+}
+
+/// The memory-bound ops around the GEMMs of a UNet level (SVD level 1 at 2 frames of
+/// 256×256 px: 2048 tokens × 320 channels), with GB/s counted as one read and one write of
+/// the tensor per op.
+fn rowwise(ctx: &Ctx) {
+    let (n, c, hw) = (2, 320, 1024);
+    let x = ctx
+        .from_slice(&values(n * c * hw, 5), &[n, c, 32, 32])
+        .unwrap();
+    let t = ctx.reshape(&x, &[n * hw, c]).unwrap();
+    let w = ctx.from_slice(&values(c, 6), &[c]).unwrap();
+    let bytes = (2 * 4 * n * c * hw) as f64;
+    let cases: [(&str, &dyn Fn() -> Tensor); 5] = [
+        ("layer_norm 2048x320", &|| {
+            ctx.layer_norm(&t, Some(&w), Some(&w), 1e-5).unwrap()
+        }),
+        ("group_norm 2x320x32x32 g=32", &|| {
+            ctx.group_norm(&x, 32, Some(&w), Some(&w), 1e-6).unwrap()
+        }),
+        ("add 2048x320 + [320]", &|| ctx.add(&t, &w).unwrap()),
+        ("silu 2048x320", &|| ctx.silu(&t).unwrap()),
+        ("permute 2x320x1024 -> 2x1024x320", &|| {
+            ctx.permute(&ctx.reshape(&x, &[n, c, hw]).unwrap(), &[0, 2, 1])
+                .unwrap()
+        }),
+    ];
+    for (name, f) in cases {
+        let ms = time(ctx, f);
+        println!("nn {name} ms={ms:.3} gbps={:.2}", bytes / ms / 1e6);
+    }
 }
 
 /// Fused attention forward, one head of 64 (4·L²·64 FLOPs counted).
@@ -275,7 +311,13 @@ fn main() {
         gemm_kn(&ctx, m, n, k);
     }
     if only.is_empty() || only.contains("conv") {
-        conv(&ctx, 64, 128);
+        conv(&ctx, 1, 64, 128, false);
+        // the SVD UNet's first and deepest levels at 2 frames of 256×256 px
+        conv(&ctx, 2, 320, 32, true);
+        conv(&ctx, 2, 1280, 4, true);
+    }
+    if only.is_empty() || only.contains("rowwise") {
+        rowwise(&ctx);
     }
     if only.is_empty() || only.contains("dino") {
         dino(&ctx);

@@ -1,7 +1,7 @@
 //! Stable Video Diffusion throughput: `cargo bench --bench svd`. One line per case:
 //! `svd <net> <config> <case> <shape> ms=<median> gflop=<FLOPs of one call, from the shapes>
 //! gflops=<gflop / median> vs_gemm=<gflops / the GEMM baseline's> peak_mib=<pool bytes>
-//! dispatches=<per call>`.
+//! live_peak_mib=<most bytes live tensors held at once> dispatches=<per call>`.
 //! The baseline, `svd gemm 2048x2048x1024` (as benches/nn.rs measures it, f16 weights where
 //! the adapter has f16), runs first in the same process; the networks are GEMM-bound, so
 //! vs_gemm says how much of the adapter's matrix throughput a call reaches.
@@ -61,6 +61,9 @@ struct Timing {
     ms: f64,
     /// Pool live + free bytes after the runs.
     peak_bytes: u64,
+    /// The most bytes live tensors held at once (weights included; the free lists'
+    /// size-class slack not): what the plan estimates.
+    live_peak_bytes: u64,
     /// Dispatches of one call (the warm-up's).
     dispatches: u64,
 }
@@ -89,6 +92,7 @@ fn time(ctx: &Ctx, runs: usize, f: &dyn Fn() -> Tensor) -> Timing {
     Timing {
         ms: ms[ms.len() / 2],
         peak_bytes: s.live_bytes + s.free_bytes,
+        live_peak_bytes: s.peak_live_bytes,
         dispatches,
     }
 }
@@ -98,11 +102,12 @@ fn report(what: &str, flops: f64, t: &Timing, gemm: f64, extra: &str) -> f64 {
     let gflops = flops / t.ms / 1e6;
     println!(
         "svd {what} ms={:.1} gflop={:.4} gflops={gflops:.2} vs_gemm={:.3} peak_mib={} \
-         dispatches={}{extra}",
+         live_peak_mib={} dispatches={}{extra}",
         t.ms,
         flops / 1e9,
         gflops / gemm,
         t.peak_bytes >> 20,
+        t.live_peak_bytes >> 20,
         t.dispatches
     );
     gflops
