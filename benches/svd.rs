@@ -209,12 +209,20 @@ fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
     let full = UNetSpatioTemporalConfig::published();
     let (wb, params) = weight_bytes(ctx, &full, true);
     let plan = planned_peak(ctx, &full, true, (14, 72, 128));
+    // frame tiles at that size: each under the tile budget, so no buffer above the binding
+    let shapes = UNetSpatioTemporalConditionModel::new(ctx, &full, &Weights::shapes_only());
+    let shapes = shapes.expect("the published config builds");
+    let per_tile = shapes.frames_per_tile(ctx, 72, 128).unwrap();
+    let info = &ctx.gpu.info;
     println!(
         "svd unet plan f=14 576x1024 (latent 72x128) params={params} weights_mib={} \
-         planned_peak_mib={} gflop={:.0} (computed, not run)",
+         planned_peak_mib={} gflop={:.0} frames_per_tile={per_tile} largest_tile_mib={} \
+         binding_mib={} (computed, not run)",
         wb >> 20,
         plan >> 20,
-        unet_flops(&full, 1, 14, 72, 128) / 1e9
+        unet_flops(&full, 1, 14, 72, 128) / 1e9,
+        (per_tile.min(14) as u64 * shapes.frame_bytes(72, 128)) >> 20,
+        info.max_storage_binding.min(info.max_buffer_size) >> 20
     );
     if full_cases {
         let weights = Weights::random(7).with_f16(ctx.gpu.info.f16);

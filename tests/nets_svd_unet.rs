@@ -14,7 +14,7 @@ use gsd::nets::svd_unet::{
     UNetSpatioTemporalConfig,
 };
 use gsd::nets::weights::{Loader, Weights};
-use gsd::nn::Ctx;
+use gsd::nn::{Ctx, CtxOptions};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -94,6 +94,45 @@ fn unet_matches_diffusers_f32() {
     // B=2, F=3 at 12×16; B=1, F=2 at 11×15 (the forced upsample size path)
     parity(&ctx, &model, "f32_b2f3_12x16");
     parity(&ctx, &model, "f32_b1f2_11x15");
+}
+
+/// The UNet in frame tiles (as at SVD's native size, where one activation would exceed the
+/// binding limit) against the same diffusers fixtures: tiles of whole samples, samples split
+/// over tiles (temporal layers on pixel bands, the temporal GroupNorm's statistics across
+/// tiles), one frame per tile; no buffer above the tile budget.
+#[test]
+fn unet_in_frame_tiles_matches_diffusers() {
+    let probe = ctx();
+    let shapes =
+        UNetSpatioTemporalConditionModel::new(&probe, &tiny_config(), &tiny_weights()).unwrap();
+    for (case, (h, w), per_tile) in [
+        ("f32_b2f3_12x16", (12, 16), 3),
+        ("f32_b2f3_12x16", (12, 16), 2),
+        ("f32_b1f2_11x15", (11, 15), 1),
+    ] {
+        let budget = per_tile * shapes.frame_bytes(h, w);
+        let ctx = Ctx::with_options(
+            common::gpu(),
+            CtxOptions {
+                tile_bytes: Some(budget),
+                conv_col_bytes: Some(budget),
+                ..Default::default()
+            },
+        );
+        let model =
+            UNetSpatioTemporalConditionModel::new(&ctx, &tiny_config(), &tiny_weights()).unwrap();
+        assert_eq!(
+            model.frames_per_tile(&ctx, h, w).unwrap(),
+            per_tile as usize
+        );
+        ctx.trim_pool();
+        parity(&ctx, &model, case);
+        let largest = ctx.pool_stats().largest_bytes;
+        assert!(
+            largest <= budget * 5 / 4,
+            "{case} in tiles of {per_tile}: a {largest}-byte buffer over the {budget}-byte budget"
+        );
+    }
 }
 
 /// Writes `w` rounded to f16 as a unet/ folder (config.json +

@@ -8,6 +8,7 @@ use gsd::nets::svd_unet::{UNetSpatioTemporalConditionModel, UNetSpatioTemporalCo
 use gsd::nets::svd_vae::AutoencoderKLTemporalDecoderConfig;
 use gsd::nets::vit::ViTConfig;
 use gsd::nets::{ClipVisionConfig, DPTConfig, Weights};
+use gsd::nn::pool::size_class;
 use gsd::nn::Ctx;
 
 /// FLOPs of one UNet call on [B, F, C, h, w], walking the blocks as the model builds them.
@@ -138,7 +139,8 @@ pub fn weight_bytes(ctx: &Ctx, c: &UNetSpatioTemporalConfig, f16: bool) -> (u64,
     requested_bytes(&w, f16)
 }
 
-/// The plan's peak for a no-grad call on [B·F] frames of h×w latents: the weights, every
+/// The plan's peak for a no-grad call on [B·F] frames of h×w latents: the weights (as the
+/// pool allocates them), every
 /// skip state (held until its up layer), the hidden state at the deepest point, and the
 /// largest transient of one block: in a level-ℓ transformer with C channels over N tokens,
 /// ~14 N·C-sized f32 tensors alive at once (residual, norms, q/k/v before and after the
@@ -150,7 +152,9 @@ pub fn planned_peak(
     f16: bool,
     (bf, h, w): (usize, usize, usize),
 ) -> u64 {
-    let (weights, _) = weight_bytes(ctx, c, f16);
+    let shapes = Weights::shapes_only();
+    UNetSpatioTemporalConditionModel::new(ctx, c, &shapes).expect("builds");
+    let weights = allocated_bytes(&shapes, f16);
     let lv = c.levels().expect("valid config");
     let ch = &c.block_out_channels;
     let limit = ctx
@@ -384,6 +388,18 @@ pub fn dino_vits16_published() -> ViTConfig {
 
 /// Bytes and count of the parameters a model requests when built from `w` (shapes only),
 /// stored as the loader stores them (with `f16`: rank ≥ 2 as f16, the rest f32).
+/// Bytes the pool allocates for the weights: each tensor in its size class (up to 25% over
+/// its bytes).
+pub fn allocated_bytes(w: &Weights, f16: bool) -> u64 {
+    w.requested()
+        .iter()
+        .map(|(_, s)| {
+            let half = f16 && s.len() >= 2;
+            size_class(s.iter().product::<usize>() as u64 * if half { 2 } else { 4 })
+        })
+        .sum()
+}
+
 pub fn requested_bytes(w: &Weights, f16: bool) -> (u64, usize) {
     let req = w.requested();
     let bytes = req

@@ -30,6 +30,7 @@ pub mod lpips;
 pub mod pos;
 pub mod presets;
 pub mod svd_blocks;
+pub mod svd_tiles;
 pub mod svd_unet;
 pub mod svd_vae;
 pub mod vit;

@@ -11,6 +11,7 @@
 //! statistics over (channels of a group, F, H, W).
 
 use super::layers::Linear;
+use super::svd_tiles::{group_stats, rows, Tiles};
 use super::weights::Vb;
 use crate::nn::{Conv2d, Ctx, Tensor};
 use anyhow::{bail, ensure, Result};
@@ -47,6 +48,34 @@ impl GroupNorm {
             Some(&self.bias),
             self.eps,
         )
+    }
+
+    /// The norm of one sample x [1, C, ...] with statistics computed elsewhere (mean and
+    /// √(var + eps) per group, [G] each: [`group_stats`](super::svd_tiles::group_stats) over
+    /// all of the sample's frame tiles when x is one band of them).
+    pub fn forward_with_stats(
+        &self,
+        ctx: &Ctx,
+        x: &Tensor,
+        mean: &Tensor,
+        std: &Tensor,
+    ) -> Result<Tensor> {
+        let (c, g) = (x.shape()[1], self.groups);
+        ensure!(
+            x.shape()[0] == 1,
+            "GroupNorm with given statistics on {:?}",
+            x.shape()
+        );
+        let grouped = ctx.reshape(x, &[g, x.numel() / g])?;
+        let n = ctx.sub(&grouped, &ctx.reshape(mean, &[g, 1])?)?;
+        let n = ctx.div(&n, &ctx.reshape(std, &[g, 1])?)?;
+        let mut affine = vec![1, c];
+        affine.resize(x.rank(), 1);
+        let n = ctx.mul(
+            &ctx.reshape(&n, x.shape())?,
+            &ctx.reshape(&self.weight, &affine)?,
+        )?;
+        ctx.add(&n, &ctx.reshape(&self.bias, &affine)?)
     }
 }
 
@@ -225,9 +254,14 @@ impl TemporalResnetBlock {
     /// block has `time_emb_proj`.
     pub fn forward(&self, ctx: &Ctx, x: &Tensor, temb: Option<&Tensor>) -> Result<Tensor> {
         ensure!(x.rank() == 4, "TemporalResnetBlock input {:?}", x.shape());
-        let (b, f) = (x.shape()[0], x.shape()[2]);
-        let h = ctx.silu(&self.norm1.forward(ctx, x)?)?;
-        let mut h = self.conv1.forward(ctx, &h)?;
+        let h = self.first_half(ctx, &self.norm1.forward(ctx, x)?, temb)?;
+        self.second_half(ctx, x, &self.norm2.forward(ctx, &h)?)
+    }
+
+    /// `conv1(silu(n1)) + proj(silu(temb))` from n1 = norm1(x) [B, C, F, P].
+    pub fn first_half(&self, ctx: &Ctx, n1: &Tensor, temb: Option<&Tensor>) -> Result<Tensor> {
+        let (b, f) = (n1.shape()[0], n1.shape()[2]);
+        let mut h = self.conv1.forward(ctx, &ctx.silu(n1)?)?;
         if let Some(proj) = &self.time_emb_proj {
             let Some(temb) = temb else {
                 bail!("TemporalResnetBlock with time_emb_proj needs a time embedding");
@@ -242,8 +276,12 @@ impl TemporalResnetBlock {
             let t = ctx.permute(&ctx.reshape(&t, &[b, f, c])?, &[0, 2, 1])?;
             h = ctx.add(&h, &ctx.reshape(&t, &[b, c, f, 1])?)?;
         }
-        let h = ctx.silu(&self.norm2.forward(ctx, &h)?)?;
-        let h = self.conv2.forward(ctx, &h)?;
+        Ok(h)
+    }
+
+    /// `shortcut(x) + conv2(silu(n2))` from n2 = norm2 of the first half's output.
+    pub fn second_half(&self, ctx: &Ctx, x: &Tensor, n2: &Tensor) -> Result<Tensor> {
+        let h = self.conv2.forward(ctx, &ctx.silu(n2)?)?;
         let skip = match &self.conv_shortcut {
             Some(c) => c.forward(ctx, x)?,
             None => x.clone(),
@@ -366,20 +404,41 @@ impl AlphaBlender {
         frame_shape: &[usize],
     ) -> Result<Tensor> {
         let a = self.alpha(ctx, image_only)?;
-        let a = if a.numel() > 1 {
-            ensure!(
-                frame_shape.iter().product::<usize>() == a.numel(),
-                "α of {:?} cannot take the shape {frame_shape:?}",
-                a.shape()
-            );
-            ctx.reshape(&a, frame_shape)?
-        } else {
-            a
-        };
-        // α·s + (1 − α)·t = t + α·(s − t)
-        let d = ctx.sub(x_spatial, x_temporal)?;
-        ctx.add(x_temporal, &ctx.mul(&a, &d)?)
+        let a = frames_alpha(ctx, &a, 0, a.numel(), frame_shape)?;
+        blend(ctx, x_spatial, x_temporal, &a)
     }
+}
+
+/// Frames [first, first + n) of α (shape [1], or [B, F] read as B·F frames) under the shape
+/// `frame_shape` that broadcasts it against their tensors; a scalar α stays as it is.
+pub fn frames_alpha(
+    ctx: &Ctx,
+    a: &Tensor,
+    first: usize,
+    n: usize,
+    frame_shape: &[usize],
+) -> Result<Tensor> {
+    if a.numel() == 1 {
+        return Ok(a.clone());
+    }
+    ensure!(
+        frame_shape.iter().product::<usize>() == n && first + n <= a.numel(),
+        "α of {:?} cannot take frames {first}..{} as {frame_shape:?}",
+        a.shape(),
+        first + n
+    );
+    let flat = ctx.reshape(a, &[a.numel()])?;
+    let part = match (first, n == a.numel()) {
+        (0, true) => flat,
+        _ => ctx.narrow(&flat, 0, first, n)?,
+    };
+    ctx.reshape(&part, frame_shape)
+}
+
+/// α·s + (1 − α)·t, computed as t + α·(s − t).
+pub fn blend(ctx: &Ctx, s: &Tensor, t: &Tensor, a: &Tensor) -> Result<Tensor> {
+    let d = ctx.sub(s, t)?;
+    ctx.add(t, &ctx.mul(a, &d)?)
 }
 
 /// diffusers `SpatioTemporalResBlock`: a [`ResnetBlock2D`] per frame, a
@@ -459,14 +518,91 @@ impl SpatioTemporalResBlock {
             "SpatioTemporalResBlock input {:?} for {b}×{f} frames",
             x.shape()
         );
-        let h = self.spatial_res_block.forward(ctx, x, temb)?;
-        let (hh, ww) = (h.shape()[2], h.shape()[3]);
-        let spatial = to_channels_frames(ctx, &h, b, f)?;
-        let temporal = self.temporal_res_block.forward(ctx, &spatial, temb)?;
-        let mixed =
-            self.time_mixer
-                .forward(ctx, &spatial, &temporal, Some(image_only), &[b, 1, f, 1])?;
-        from_channels_frames(ctx, &mixed, hh, ww)
+        self.forward_tiles(ctx, &Tiles::whole(x, f), temb, image_only)?
+            .join(ctx)
+    }
+
+    /// [`SpatioTemporalResBlock::forward`] on frame tiles of [B·F, C, H, W]; temb covers all
+    /// B·F frames.
+    pub fn forward_tiles(
+        &self,
+        ctx: &Ctx,
+        x: &Tiles,
+        temb: Option<&Tensor>,
+        image_only: &ImageOnly,
+    ) -> Result<Tiles> {
+        let f = image_only.frames;
+        let temb_of = |s0, n| temb.map(|t| rows(ctx, t, s0, n)).transpose();
+        let h = x.map(|p, s0, n| {
+            self.spatial_res_block
+                .forward(ctx, p, temb_of(s0, n)?.as_ref())
+        })?;
+        let a = self.time_mixer.alpha(ctx, Some(image_only))?;
+        if !h.whole_samples() {
+            return self.temporal_by_bands(ctx, &h, temb, &a);
+        }
+        h.map(|p, s0, n| {
+            let (b, hh, ww) = (n / f, p.shape()[2], p.shape()[3]);
+            let spatial = to_channels_frames(ctx, p, b, f)?;
+            let t = temb_of(s0, n)?;
+            let temporal = self.temporal_res_block.forward(ctx, &spatial, t.as_ref())?;
+            let a = frames_alpha(ctx, &a, s0, n, &[b, 1, f, 1])?;
+            from_channels_frames(ctx, &blend(ctx, &spatial, &temporal, &a)?, hh, ww)
+        })
+    }
+
+    /// The temporal block and the blend where samples are split over tiles: on pixel bands
+    /// of all of a sample's frames, with each GroupNorm's statistics taken over the whole
+    /// sample first.
+    fn temporal_by_bands(
+        &self,
+        ctx: &Ctx,
+        h: &Tiles,
+        temb: Option<&Tensor>,
+        a: &Tensor,
+    ) -> Result<Tiles> {
+        let r = &self.temporal_res_block;
+        let f = h.frames;
+        let (hh, ww) = (h.parts[0].shape()[2], h.parts[0].shape()[3]);
+        let flat = h.map(|p, _, n| ctx.reshape(p, &[n, p.shape()[1], hh * ww]))?;
+        // a band [F, C, P] as the temporal layout [1, C, F, P] and back
+        let to_cf = |g: &Tensor| {
+            let (c, p) = (g.shape()[1], g.shape()[2]);
+            ctx.reshape(&ctx.permute(g, &[1, 0, 2])?, &[1, c, f, p])
+        };
+        let from_cf = |y: &Tensor| {
+            let (c, p) = (y.shape()[1], y.shape()[3]);
+            ctx.permute(&ctx.reshape(y, &[c, f, p])?, &[1, 0, 2])
+        };
+        let stats = |t: &Tiles, norm: &GroupNorm| -> Result<Vec<(Tensor, Tensor)>> {
+            (0..t.samples())
+                .map(|s| {
+                    let parts: Vec<&Tensor> = t.of_sample(s).iter().map(|&i| &t.parts[i]).collect();
+                    group_stats(ctx, &parts, norm.groups, norm.eps)
+                })
+                .collect()
+        };
+        // convs see [1, C, F, P]: the (3, 1) conv's column matrix is 3× the band
+        let band = ctx.tile_bytes() / 4;
+        let s1 = stats(&flat, &r.norm1)?;
+        let first = Tiles::by_bands(ctx, &[&flat], 2, band, |g, s| {
+            let n1 = r
+                .norm1
+                .forward_with_stats(ctx, &to_cf(&g[0])?, &s1[s].0, &s1[s].1)?;
+            let t = temb.map(|t| rows(ctx, t, s * f, f)).transpose()?;
+            from_cf(&r.first_half(ctx, &n1, t.as_ref())?)
+        })?;
+        let s2 = stats(&first, &r.norm2)?;
+        let out = Tiles::by_bands(ctx, &[&flat, &first], 2, band, |g, s| {
+            let x = to_cf(&g[0])?;
+            let n2 = r
+                .norm2
+                .forward_with_stats(ctx, &to_cf(&g[1])?, &s2[s].0, &s2[s].1)?;
+            let temporal = r.second_half(ctx, &x, &n2)?;
+            let a = frames_alpha(ctx, a, s * f, f, &[1, 1, f, 1])?;
+            from_cf(&blend(ctx, &x, &temporal, &a)?)
+        })?;
+        out.map(|p, _, n| ctx.reshape(p, &[n, p.shape()[1], hh, ww]))
     }
 }
 

@@ -6,14 +6,18 @@
 //! [`svd_blocks`](super::svd_blocks), shared with the VAE.
 //!
 //! Layout: frames are folded into the batch (`[B·F, C, H, W]`) as diffusers does;
-//! temporal layers regroup them per pixel.
+//! temporal layers regroup them per pixel. Where one activation would not fit one buffer
+//! (SVD's native 576×1024 at 14 or 25 frames) the blocks run on frame tiles
+//! ([`svd_tiles`](super::svd_tiles)); [`UNetSpatioTemporalConditionModel::forward`] picks
+//! the tiles from [`crate::nn::CtxOptions::tile_bytes`].
 
 use super::hub::{read_config, ModelDir};
 use super::layers::{LayerNorm, Linear};
 use super::svd_blocks::{
-    AlphaBlender, Conv, Downsample2D, GroupNorm, ImageOnly, MergeStrategy, SpatioTemporalArgs,
-    SpatioTemporalResBlock, Upsample2D,
+    blend, frames_alpha, AlphaBlender, Conv, Downsample2D, GroupNorm, ImageOnly, MergeStrategy,
+    SpatioTemporalArgs, SpatioTemporalResBlock, Upsample2D,
 };
+use super::svd_tiles::{rows, tile_ranges, Tiles};
 use super::weights::{Loader, Vb, Weights};
 use crate::nn::{Ctx, Tensor};
 use anyhow::{bail, ensure, Result};
@@ -215,11 +219,9 @@ impl TimestepEmbedding {
     }
 }
 
-/// Bytes one buffer may take (the adapter's storage-binding limit, leaving the pool's 25%
-/// size-class rounding room).
+/// Bytes one buffer may take ([`crate::nn::CtxOptions::tile_bytes`]).
 fn buffer_budget(ctx: &Ctx) -> u64 {
-    let info = &ctx.gpu.info;
-    info.max_storage_binding.min(info.max_buffer_size) / 5 * 4
+    ctx.tile_bytes()
 }
 
 /// `f` applied to row blocks of `x` (split along axis 0) so that no block's widest
@@ -249,7 +251,8 @@ fn by_rows(
 /// (projections, the head-major copies [G, heads, L, dim_head], the output) has the size
 /// of the input or the context, so it fits the binding limit whenever they do: at SVD's
 /// 576×1024 the spatial layers see 9216 tokens per frame and the temporal ones 25 frames per
-/// pixel without any larger buffer.
+/// pixel without any larger buffer; the UNet's frame tiles and pixel bands keep the inputs
+/// themselves under the limit.
 pub struct Attention {
     pub to_q: Linear,
     pub to_k: Linear,
@@ -485,40 +488,70 @@ impl TransformerSpatioTemporal {
         image_only: &ImageOnly,
         context: &Tensor,
     ) -> Result<Tensor> {
-        let (bf, c, h, w) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
         let (b, frames) = (image_only.batch, image_only.frames);
         ensure!(
-            x.rank() == 4 && bf == b * frames && context.shape()[0] == b,
+            x.rank() == 4 && x.shape()[0] == b * frames && context.shape()[0] == b,
             "TransformerSpatioTemporalModel input {:?}, context {:?} for {b}×{frames} frames",
             x.shape(),
             context.shape()
         );
-        let n = ctx.group_norm(
-            x,
-            GROUPS,
-            Some(&self.norm_weight),
-            Some(&self.norm_bias),
-            1e-6,
-        )?;
-        let n = ctx.reshape(&ctx.permute(&n, &[0, 2, 3, 1])?, &[bf, h * w, c])?;
-        let mut hs = self.proj_in.forward(ctx, &n)?;
+        self.forward_tiles(ctx, &Tiles::whole(x, frames), image_only, context)?
+            .join(ctx)
+    }
+
+    /// [`TransformerSpatioTemporal::forward`] on frame tiles of [B·F, C, H, W].
+    pub fn forward_tiles(
+        &self,
+        ctx: &Ctx,
+        x: &Tiles,
+        image_only: &ImageOnly,
+        context: &Tensor,
+    ) -> Result<Tiles> {
+        let p0 = x.parts[0].shape();
+        let (c, h, w) = (p0[1], p0[2], p0[3]);
+        let frames = image_only.frames;
+        let mut hs = x.map(|p, _, n| {
+            let g = GROUPS;
+            let n_ = ctx.group_norm(p, g, Some(&self.norm_weight), Some(&self.norm_bias), 1e-6)?;
+            let n_ = ctx.reshape(&ctx.permute(&n_, &[0, 2, 3, 1])?, &[n, h * w, c])?;
+            self.proj_in.forward(ctx, &n_)
+        })?;
         // frame i's position: Timesteps(C, True, 0) of i, the same for every sample
         let idx: Vec<f32> = (0..frames).map(|i| i as f32).collect();
         let t = ctx.from_slice(&timestep_embedding(&idx, c), &[frames, c])?;
         let emb = self.time_pos_embed.forward(ctx, &t)?;
-        let emb = ctx.reshape(&emb, &[1, frames, 1, c])?;
+        let alpha = self.time_mixer.alpha(ctx, Some(image_only))?;
+        let whole = x.whole_samples();
+        // the image embedding of a tile's samples
+        let context_of = |s0: usize, n: usize| rows(ctx, context, s0 / frames, n.div_ceil(frames));
         for (block, temporal) in self.blocks.iter().zip(&self.temporal_blocks) {
-            hs = block.forward(ctx, &hs, context)?;
-            let with_pos = ctx.add(&ctx.reshape(&hs, &[b, frames, h * w, c])?, &emb)?;
-            let with_pos = ctx.reshape(&with_pos, &[bf, h * w, c])?;
-            let mixed = temporal.forward(ctx, &with_pos, frames, context)?;
-            hs = self
-                .time_mixer
-                .forward(ctx, &hs, &mixed, Some(image_only), &[bf, 1, 1])?;
+            hs = hs.map(|p, s0, n| block.forward(ctx, p, &context_of(s0, n)?))?;
+            let with_pos = hs.map(|p, s0, n| {
+                if whole {
+                    let e = ctx.reshape(&emb, &[1, frames, 1, c])?;
+                    let y = ctx.add(&ctx.reshape(p, &[n / frames, frames, h * w, c])?, &e)?;
+                    return ctx.reshape(&y, &[n, h * w, c]);
+                }
+                let e = rows(ctx, &emb, s0 % frames, n)?;
+                ctx.add(p, &ctx.reshape(&e, &[n, 1, c])?)
+            })?;
+            let mixed = if whole {
+                with_pos.map(|p, s0, n| temporal.forward(ctx, p, frames, &context_of(s0, n)?))?
+            } else {
+                // every frame of a pixel band of one sample at a time
+                Tiles::by_bands(ctx, &[&with_pos], 1, ctx.tile_bytes(), |g, s| {
+                    temporal.forward(ctx, &g[0], frames, &rows(ctx, context, s, 1)?)
+                })?
+            };
+            hs = hs.zip(&mixed, |sp, tm, s0, n| {
+                blend(ctx, sp, tm, &frames_alpha(ctx, &alpha, s0, n, &[n, 1, 1])?)
+            })?;
         }
-        let y = self.proj_out.forward(ctx, &hs)?;
-        let y = ctx.permute(&ctx.reshape(&y, &[bf, h, w, c])?, &[0, 3, 1, 2])?;
-        ctx.add(&y, x)
+        hs.zip(x, |p, input, _, n| {
+            let y = self.proj_out.forward(ctx, p)?;
+            let y = ctx.permute(&ctx.reshape(&y, &[n, h, w, c])?, &[0, 3, 1, 2])?;
+            ctx.add(&y, input)
+        })
     }
 }
 
@@ -596,17 +629,17 @@ impl DownBlock {
     }
 
     /// Returns the output and appends every skip state to `skips`.
-    fn forward(&self, ctx: &Ctx, x: &Tensor, k: &Cond, skips: &mut Vec<Tensor>) -> Result<Tensor> {
+    fn forward(&self, ctx: &Ctx, x: &Tiles, k: &Cond, skips: &mut Vec<Tiles>) -> Result<Tiles> {
         let mut h = x.clone();
         for (l, r) in self.resnets.iter().enumerate() {
-            h = r.forward(ctx, &h, Some(k.temb), k.image_only)?;
+            h = r.forward_tiles(ctx, &h, Some(k.temb), k.image_only)?;
             if let Some(a) = self.attentions.get(l) {
-                h = a.forward(ctx, &h, k.image_only, k.context)?;
+                h = a.forward_tiles(ctx, &h, k.image_only, k.context)?;
             }
             skips.push(h.clone());
         }
         if let Some(d) = &self.downsampler {
-            h = d.forward(ctx, &h)?;
+            h = h.map(|p, _, _| d.forward(ctx, p))?;
             skips.push(h.clone());
         }
         Ok(h)
@@ -639,11 +672,11 @@ impl MidBlock {
         })
     }
 
-    fn forward(&self, ctx: &Ctx, x: &Tensor, k: &Cond) -> Result<Tensor> {
-        let mut h = self.resnets[0].forward(ctx, x, Some(k.temb), k.image_only)?;
+    fn forward(&self, ctx: &Ctx, x: &Tiles, k: &Cond) -> Result<Tiles> {
+        let mut h = self.resnets[0].forward_tiles(ctx, x, Some(k.temb), k.image_only)?;
         for (a, r) in self.attentions.iter().zip(&self.resnets[1..]) {
-            h = a.forward(ctx, &h, k.image_only, k.context)?;
-            h = r.forward(ctx, &h, Some(k.temb), k.image_only)?;
+            h = a.forward_tiles(ctx, &h, k.image_only, k.context)?;
+            h = r.forward_tiles(ctx, &h, Some(k.temb), k.image_only)?;
         }
         Ok(h)
     }
@@ -710,22 +743,22 @@ impl UpBlock {
     fn forward(
         &self,
         ctx: &Ctx,
-        x: &Tensor,
+        x: &Tiles,
         k: &Cond,
-        skips: &mut Vec<Tensor>,
+        skips: &mut Vec<Tiles>,
         size: Option<(usize, usize)>,
-    ) -> Result<Tensor> {
+    ) -> Result<Tiles> {
         let mut h = x.clone();
         for (l, r) in self.resnets.iter().enumerate() {
             let s = skips.pop().expect("one skip state per up layer");
-            h = ctx.concat(&[&h, &s], 1)?;
-            h = r.forward(ctx, &h, Some(k.temb), k.image_only)?;
+            h = h.zip(&s, |a, b, _, _| ctx.concat(&[a, b], 1))?;
+            h = r.forward_tiles(ctx, &h, Some(k.temb), k.image_only)?;
             if let Some(a) = self.attentions.get(l) {
-                h = a.forward(ctx, &h, k.image_only, k.context)?;
+                h = a.forward_tiles(ctx, &h, k.image_only, k.context)?;
             }
         }
         if let Some(u) = &self.upsampler {
-            h = u.forward(ctx, &h, size)?;
+            h = h.map(|p, _, _| u.forward(ctx, p, size))?;
         }
         Ok(h)
     }
@@ -887,7 +920,9 @@ impl UNetSpatioTemporalConditionModel {
             image_only: &image_only,
         };
         let x = ctx.reshape(sample, &[b * f, s[2], h, w])?;
-        let mut x = self.conv_in.forward(ctx, &x)?;
+        let ranges = tile_ranges(b, f, self.frames_per_tile(ctx, h, w)?);
+        let x = Tiles::split(ctx, &x, f, &ranges)?;
+        let mut x = x.map(|p, _, _| self.conv_in.forward(ctx, p))?;
         let mut skips = vec![x.clone()];
         for d in &self.down_blocks {
             x = d.forward(ctx, &x, &k, &mut skips)?;
@@ -898,14 +933,50 @@ impl UNetSpatioTemporalConditionModel {
         for u in &self.up_blocks {
             let keep = skips.len() - u.resnets.len();
             // the size of the next level's skips, as diffusers' upsample_size
-            let size = match keep.checked_sub(1).map(|i| &skips[i]) {
-                Some(t) if forced => Some((t.shape()[2], t.shape()[3])),
+            let size = match keep.checked_sub(1).map(|i| skips[i].parts[0].shape()) {
+                Some(t) if forced => Some((t[2], t[3])),
                 _ => None,
             };
             x = u.forward(ctx, &x, &k, &mut skips, size)?;
         }
-        let x = ctx.silu(&self.conv_norm_out.forward(ctx, &x)?)?;
-        let y = self.conv_out.forward(ctx, &x)?;
-        ctx.reshape(&y, &[b, f, self.config.out_channels, h, w])
+        let y = x.map(|p, _, _| {
+            let p = ctx.silu(&self.conv_norm_out.forward(ctx, p)?)?;
+            self.conv_out.forward(ctx, &p)
+        })?;
+        ctx.reshape(&y.join(ctx)?, &[b, f, self.config.out_channels, h, w])
+    }
+
+    /// Bytes of the widest per-frame activation at h×w latents (f32): an up block's input,
+    /// the level's skip and the state from below concatenated, with the one-pixel border a
+    /// 3×3 conv pads it by when it runs in row bands. Every layer's other buffers
+    /// are at most that wide per frame (feed-forward projections and conv column matrices
+    /// split themselves).
+    pub fn frame_bytes(&self, h: usize, w: usize) -> u64 {
+        let ch = &self.config.block_out_channels;
+        let n = ch.len();
+        let (mut hh, mut ww) = (h, w);
+        let mut widest = 0u64;
+        for i in 0..n {
+            let below = ch[(i + 1).min(n - 1)].max(ch[i]);
+            let skip = ch[i].max(ch[i.saturating_sub(1)]);
+            widest = widest.max(((below + skip) * (hh + 2) * (ww + 2) * 4) as u64);
+            (hh, ww) = (hh.div_ceil(2), ww.div_ceil(2));
+        }
+        widest
+    }
+
+    /// Frames per tile at h×w latents: as many as keep [`Self::frame_bytes`] under
+    /// [`crate::nn::CtxOptions::tile_bytes`].
+    pub fn frames_per_tile(&self, ctx: &Ctx, h: usize, w: usize) -> Result<usize> {
+        let widest = self.frame_bytes(h, w);
+        let fit = ctx.tile_bytes() / widest.max(1);
+        ensure!(
+            fit >= 1,
+            "one frame of {h}×{w} latents needs {} MiB in the UNet's widest layer, above the \
+             {} MiB one buffer may hold on this adapter",
+            widest >> 20,
+            ctx.tile_bytes() >> 20
+        );
+        Ok(fit as usize)
     }
 }

@@ -33,6 +33,10 @@ pub struct CtxOptions {
     /// Largest im2col buffer of one conv2d, in bytes; a larger conv runs in bands of output
     /// rows (and per sample). `None`: the adapter's storage-binding limit, at most 256 MiB.
     pub conv_col_bytes: Option<u64>,
+    /// Largest tensor the networks plan one buffer for when they split their work (the SVD
+    /// UNet's frame tiles and pixel bands, feed-forward row blocks). `None`: 4/5 of the
+    /// adapter's storage-binding limit (room for the pool's size classes).
+    pub tile_bytes: Option<u64>,
 }
 
 impl Default for CtxOptions {
@@ -42,6 +46,7 @@ impl Default for CtxOptions {
             gemm_tile: None,
             cpu_kernels: true,
             conv_col_bytes: None,
+            tile_bytes: None,
         }
     }
 }
@@ -59,6 +64,7 @@ pub struct Ctx {
     pub(crate) gemm_tile: Option<super::GemmTile>,
     cpu_kernels: bool,
     pub(crate) conv_col_bytes: u64,
+    tile_bytes: u64,
     dispatches: Cell<u64>,
     pub(crate) profile: RefCell<Option<super::profile::Profile>>,
     /// Bound where a kernel's optional input is absent.
@@ -103,11 +109,19 @@ impl Ctx {
                     .min(gpu.info.max_storage_binding)
                     .min(gpu.info.max_buffer_size)
             }),
+            tile_bytes: opts
+                .tile_bytes
+                .unwrap_or(gpu.info.max_storage_binding.min(gpu.info.max_buffer_size) / 5 * 4),
             dispatches: Cell::new(0),
             profile: RefCell::new(None),
             dummy: gpu.buffer("nn dummy", 16),
             gpu,
         }
+    }
+
+    /// See [`CtxOptions::tile_bytes`].
+    pub fn tile_bytes(&self) -> u64 {
+        self.tile_bytes
     }
 
     /// Whether weights are stored as f16 (feature present and not turned off).

@@ -23,6 +23,9 @@ pub struct PoolStats {
     /// The most `live_bytes` has been since the pool was made or last trimmed: the tensor
     /// memory a computation needed, without the free lists' size-class fragmentation.
     pub peak_live_bytes: u64,
+    /// The largest single buffer handed out since the pool was made or last trimmed (its
+    /// size class): what must fit the adapter's storage-binding limit.
+    pub largest_bytes: u64,
 }
 
 pub struct Pool {
@@ -85,6 +88,7 @@ impl Pool {
         };
         s.live_bytes += class;
         s.peak_live_bytes = s.peak_live_bytes.max(s.live_bytes);
+        s.largest_bytes = s.largest_bytes.max(class);
         self.stats.set(s);
         PooledBuf {
             buf: Some(buf),
@@ -93,10 +97,12 @@ impl Pool {
         }
     }
 
-    /// Destroys every buffer on the free lists; the live peak restarts from the live bytes.
+    /// Destroys every buffer on the free lists; the live peak restarts from the live bytes
+    /// and the largest buffer from zero.
     pub fn trim(&self) {
         let mut s = self.stats.get();
         s.peak_live_bytes = s.live_bytes;
+        s.largest_bytes = 0;
         for (_, v) in self.free.borrow_mut().drain() {
             for b in v {
                 b.destroy();
