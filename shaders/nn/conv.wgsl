@@ -47,14 +47,9 @@ fn im2col(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
 }
 
-// dx[n, c, y, x] = Σ over taps (ky, kx) that read (y, x) of dcol[n, (c, ky, kx), (oy, ox)].
-@compute @workgroup_size(256)
-fn col2im(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-          @builtin(local_invocation_index) lid: u32) {
-    let i = (wid.x + wid.y * nwg.x) * 256u + lid;
-    if i >= p.dil.z {
-        return;
-    }
+// dx[n, c, y, x] = Σ over taps (ky, kx) that read (y, x) of dcol[n, (c, ky, kx), (oy, ox)]
+// (`px_major` false) or of dcol[(n, oy, ox), (c, ky, kx)] (true, the adjoint of im2col_px).
+fn col2im_at(i: u32, px_major: bool) -> f32 {
     let x = i % p.input.w;
     let y = (i / p.input.w) % p.input.z;
     let c = (i / (p.input.w * p.input.z)) % p.input.y;
@@ -80,11 +75,26 @@ fn col2im(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
             if ox >= p.kernel.w {
                 continue;
             }
-            let row = c * kk + ky * p.kernel.y + kx;
-            s += src[(n * p.input.y * kk + row) * l + oy * p.kernel.w + ox];
+            let tap = c * kk + ky * p.kernel.y + kx;
+            let px = oy * p.kernel.w + ox;
+            if px_major {
+                s += src[(n * l + px) * p.input.y * kk + tap];
+            } else {
+                s += src[(n * p.input.y * kk + tap) * l + px];
+            }
         }
     }
-    dst[i] = s;
+    return s;
+}
+
+@compute @workgroup_size(256)
+fn col2im(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.x + wid.y * nwg.x) * 256u + lid;
+    if i >= p.dil.z {
+        return;
+    }
+    dst[i] = col2im_at(i, false);
 }
 
 // Pixel-major im2col for groups = 1: col is [N·OH·OW][C·KH·KW], one row per output pixel
@@ -122,8 +132,6 @@ fn im2col_px(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     }
 }
 
-// The adjoint of im2col_px: dx[n, c, y, x] = Σ over taps (ky, kx) that read (y, x) of
-// dcol[(n, oy, ox), (c, ky, kx)].
 @compute @workgroup_size(256)
 fn col2im_px(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_index) lid: u32) {
@@ -131,34 +139,5 @@ fn col2im_px(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     if i >= p.dil.z {
         return;
     }
-    let x = i % p.input.w;
-    let y = (i / p.input.w) % p.input.z;
-    let c = (i / (p.input.w * p.input.z)) % p.input.y;
-    let n = i / (p.input.w * p.input.z * p.input.y);
-    let kk = p.kernel.x * p.kernel.y;
-    let row_len = p.input.y * kk;
-    var s = 0.0;
-    for (var ky = 0u; ky < p.kernel.x; ky++) {
-        let ty = i32(y + p.sp.z) - i32(ky * p.dil.x);
-        if ty < 0 || ty % i32(p.sp.x) != 0 {
-            continue;
-        }
-        let oy = u32(ty) / p.sp.x;
-        if oy >= p.kernel.z {
-            continue;
-        }
-        for (var kx = 0u; kx < p.kernel.y; kx++) {
-            let tx = i32(x + p.sp.w) - i32(kx * p.dil.y);
-            if tx < 0 || tx % i32(p.sp.y) != 0 {
-                continue;
-            }
-            let ox = u32(tx) / p.sp.y;
-            if ox >= p.kernel.w {
-                continue;
-            }
-            let px = (n * p.kernel.z + oy) * p.kernel.w + ox;
-            s += src[px * row_len + c * kk + ky * p.kernel.y + kx];
-        }
-    }
-    dst[i] = s;
+    dst[i] = col2im_at(i, true);
 }

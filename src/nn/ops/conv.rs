@@ -68,6 +68,13 @@ fn conv_params(
     ]
 }
 
+/// How a column matrix is laid out (see [`Ctx::im2col_raw`]).
+#[derive(Clone, Copy)]
+enum Col {
+    Channels,
+    Pixels,
+}
+
 impl Ctx {
     /// y [N, C, H, W] + bias [C] per channel (y itself without a bias).
     fn add_channel_bias(&self, y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
@@ -77,54 +84,27 @@ impl Ctx {
         }
     }
 
-    /// The channel-major column matrix [N, C·KH·KW, OH·OW] of x.
+    /// The column matrix of x: channel-major [N, C·KH·KW, OH·OW] (`Channels`) or
+    /// pixel-major [N·OH·OW, C·KH·KW] (`Pixels`, the rows of a groups = 1 conv's GEMM).
     fn im2col_raw(
         &self,
+        layout: Col,
         x: &Tensor,
         k: (usize, usize),
         o: (usize, usize),
         p: Conv2d,
     ) -> Result<Tensor> {
         let s = x.shape();
-        let col = self.empty(&[s[0], s[1] * k.0 * k.1, o.0 * o.1])?;
+        let (kk, px) = (s[1] * k.0 * k.1, o.0 * o.1);
+        let (shape, entry, items) = match layout {
+            // one invocation per output row run (n, c, ky, kx, oy)
+            Col::Channels => (vec![s[0], kk, px], "im2col", s[0] * kk * o.0),
+            // one invocation per (n, pixel, c)
+            Col::Pixels => (vec![s[0] * px, kk], "im2col_px", s[0] * px * s[1]),
+        };
+        let col = self.empty(&shape)?;
         self.gpu
             .check_binding("conv2d im2col buffer", col.storage().size())?;
-        // one invocation per output row run (n, c, ky, kx, oy)
-        let runs = s[0] * s[1] * k.0 * k.1 * o.0;
-        self.im2col_dispatch("im2col", x, &col, k, o, p, runs)?;
-        Ok(col)
-    }
-
-    /// The pixel-major column matrix [N·OH·OW, C·KH·KW] of x (the rows of a groups = 1
-    /// conv's GEMM).
-    fn im2col_px_raw(
-        &self,
-        x: &Tensor,
-        k: (usize, usize),
-        o: (usize, usize),
-        p: Conv2d,
-    ) -> Result<Tensor> {
-        let s = x.shape();
-        let col = self.empty(&[s[0] * o.0 * o.1, s[1] * k.0 * k.1])?;
-        self.gpu
-            .check_binding("conv2d im2col buffer", col.storage().size())?;
-        // one invocation per (n, pixel, c)
-        let items = s[0] * o.0 * o.1 * s[1];
-        self.im2col_dispatch("im2col_px", x, &col, k, o, p, items)?;
-        Ok(col)
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn im2col_dispatch(
-        &self,
-        entry: &str,
-        x: &Tensor,
-        col: &Tensor,
-        k: (usize, usize),
-        o: (usize, usize),
-        p: Conv2d,
-        items: usize,
-    ) -> Result<()> {
         let params = conv_params(x.shape(), k, o, p, items);
         let kern = self.kernel("nn/conv", entry, || CONV.to_string());
         self.dispatch(
@@ -133,14 +113,13 @@ impl Ctx {
             &[(1, x.buffer()), (2, col.buffer())],
             groups(items, 64),
         );
-        Ok(())
+        Ok(col)
     }
 
-    /// The adjoint of [`Ctx::im2col_raw`] (`entry` "col2im") or of
-    /// [`Ctx::im2col_px_raw`] ("col2im_px").
+    /// The adjoint of [`Ctx::im2col_raw`] for the same layout.
     fn col2im_raw(
         &self,
-        entry: &str,
+        layout: Col,
         col: &Tensor,
         in_shape: &[usize],
         k: (usize, usize),
@@ -148,6 +127,10 @@ impl Ctx {
         p: Conv2d,
     ) -> Result<Tensor> {
         let dx = self.empty(in_shape)?;
+        let entry = match layout {
+            Col::Channels => "col2im",
+            Col::Pixels => "col2im_px",
+        };
         let params = conv_params(in_shape, k, o, p, dx.numel());
         let kern = self.kernel("nn/conv", entry, || CONV.to_string());
         self.dispatch(
@@ -168,14 +151,14 @@ impl Ctx {
         o: (usize, usize),
         p: Conv2d,
     ) -> Result<Tensor> {
-        let dx = self.col2im_raw("col2im", col, in_shape, k, o, p)?;
+        let dx = self.col2im_raw(Col::Channels, col, in_shape, k, o, p)?;
         Ok(self.record1(
             "col2im",
             &[col],
             dx,
             Box::new(move |ctx, g, _| {
                 let g = g[0].as_ref().expect("one output");
-                Ok(vec![Some(ctx.im2col_raw(g, k, o, p)?)])
+                Ok(vec![Some(ctx.im2col_raw(Col::Channels, g, k, o, p)?)])
             }),
         ))
     }
@@ -406,7 +389,7 @@ impl Ctx {
         let w2 = self.reshape(weight, &[oc, kk])?;
         let y = {
             let _ng = self.no_grad();
-            let col = self.im2col_px_raw(&x, k, o, p)?;
+            let col = self.im2col_raw(Col::Pixels, &x, k, o, p)?;
             let y2 = self.gemm(&col, &w2, false, true, bias.as_ref())?;
             drop(col);
             let y2 = self.reshape(&y2, &[n, cols, oc])?;
@@ -431,7 +414,7 @@ impl Ctx {
                 let gy2 = ctx.reshape(&ctx.permute(&gy, &[0, 2, 1])?, &[n * cols, oc])?;
                 let dw = match gw {
                     true => {
-                        let col = ctx.im2col_px_raw(&xd, k, o, p)?;
+                        let col = ctx.im2col_raw(Col::Pixels, &xd, k, o, p)?;
                         Some(ctx.gemm(&gy2, &col, true, false, None)?)
                     }
                     false => None,
@@ -439,7 +422,7 @@ impl Ctx {
                 let dx = match gx {
                     true => {
                         let dcol = ctx.gemm(&gy2, &wd, false, false, None)?;
-                        Some(ctx.col2im_raw("col2im_px", &dcol, xd.shape(), k, o, p)?)
+                        Some(ctx.col2im_raw(Col::Pixels, &dcol, xd.shape(), k, o, p)?)
                     }
                     false => None,
                 };
@@ -475,7 +458,10 @@ impl Ctx {
         let wm = self.reshape(weight, &[g, oc / g, kk])?;
         let y = {
             let _ng = self.no_grad();
-            let col = self.reshape(&self.im2col_raw(&x, k, o, p)?, &[n, g, kk, cols])?;
+            let col = self.reshape(
+                &self.im2col_raw(Col::Channels, &x, k, o, p)?,
+                &[n, g, kk, cols],
+            )?;
             self.reshape(&self.matmul(&wm, &col)?, &[n, oc, oh, ow])?
         };
         // One node whose backward recomputes the im2col matrix from x instead of keeping it
@@ -491,7 +477,10 @@ impl Ctx {
             Box::new(move |ctx, gr, _| {
                 let gy = gr[0].as_ref().expect("one output");
                 let gy = ctx.reshape(gy, &[n, g, oc / g, cols])?;
-                let col = ctx.reshape(&ctx.im2col_raw(&xd, k, o, p)?, &[n, g, kk, cols])?;
+                let col = ctx.reshape(
+                    &ctx.im2col_raw(Col::Channels, &xd, k, o, p)?,
+                    &[n, g, kk, cols],
+                )?;
                 let dw = match gw {
                     true => Some(ctx.sum_to(&ctx.matmul_t(&gy, &col, false, true)?, wd.shape())?),
                     false => None,
@@ -502,7 +491,7 @@ impl Ctx {
                         let dcol =
                             ctx.sum_to(&ctx.matmul_t(&wd, &gy, true, false)?, &[n, g, kk, cols])?;
                         let dcol = ctx.reshape(&dcol, &[n, c * kh * kw, cols])?;
-                        Some(ctx.col2im_raw("col2im", &dcol, xd.shape(), k, o, p)?)
+                        Some(ctx.col2im_raw(Col::Channels, &dcol, xd.shape(), k, o, p)?)
                     }
                     false => None,
                 };
