@@ -321,7 +321,8 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     let dpt_c = dpt_hybrid_published();
     let (dw, dh) = midas_input_size(w, h, dpt_c.image_size);
     let k = s.inversion_steps;
-    let unet_calls = k + 3;
+    // K inversion steps, ε̂ at t − τ (the decoder-path guidance reuses it), ε̂ at t
+    let unet_calls = k + 2;
     // checkpointed passes run forward, then recompute + backward (2×) in the backward; the
     // guidance runs at x_t and x_{t−τ}
     let parts = [

@@ -221,6 +221,7 @@ fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
     assert!((u.diff_norm as f64 - norm).abs() < 1e-4 * norm);
 
     // Eq. 7–9 with the energy Σ w·x̂₀² on the decoder path: F = ε̂ − γ·ρ·2·w·x̂₀/√ᾱ
+    let mut calls = 0;
     let u = gsd_update(
         &ctx,
         &s,
@@ -228,10 +229,18 @@ fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
         &ab32,
         t,
         Some(&n),
-        &mut |x, level| eps_gpu(&ctx, x, level),
+        &mut |x, level| {
+            calls += 1;
+            eps_gpu(&ctx, x, level)
+        },
         Some(&mut |x0: &Tensor| ctx.sum_all(&ctx.mul(&wt, &ctx.square(x0)?)?)),
     )
     .unwrap();
+    assert_eq!(
+        calls,
+        s.inversion_steps + 2,
+        "the decoder path reuses the inversion's ε̂ at t − τ"
+    );
     let guided = |x: &[f64], level: usize| -> (Vec<f64>, f64) {
         let a = ab(level);
         let e = eps_f64(x, level);

@@ -434,7 +434,8 @@ fn full_guidance_runs_each_network_and_sums_the_terms() {
         [
             ("vae_encode", 1),
             ("inversion", 1),
-            ("unet", k + 3),
+            // K inversion steps, ε̂ at t − τ (reused by the decoder-path guidance), ε̂ at t
+            ("unet", k + 2),
             ("vae_decode", 2),
             ("dino", 2),
             ("dpt", 2),
@@ -458,7 +459,7 @@ fn full_guidance_runs_each_network_and_sums_the_terms() {
     assert_eq!(dj.shape(), [1, H, W]);
     assert_eq!(sc.ctx.to_vec(dj), sc.ctx.to_vec(&want));
     assert!(sc.cond(&unguided()).depth_j.is_none());
-    assert_eq!((tm.unet_calls, tm.dino_calls, tm.dpt_calls), (k + 3, 2, 2));
+    assert_eq!((tm.unet_calls, tm.dino_calls, tm.dpt_calls), (k + 2, 2, 2));
     let (sem, dep) = (tm.semantic.unwrap() as f64, tm.depth.unwrap() as f64);
     let want = s.eta_semantic * sem + s.eta_depth * dep;
     assert!((tm.energy_t as f64 - want).abs() < 1e-5 * want, "{tm:?}");

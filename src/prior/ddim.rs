@@ -64,7 +64,8 @@ pub struct Inversion {
     /// x at level t.
     pub x_t: Tensor,
     /// ε̂(x_{t−τ}, t − τ): the prediction that made the last step (the unguided ε of
-    /// ISM-style updates; the GSD step recomputes it with guidance).
+    /// ISM-style updates; the GSD step's decoder-path guidance reuses it, its UNet path
+    /// recomputes it with gradients).
     pub eps_prev: Tensor,
     /// Every level visited, in order (0 … t − τ, t).
     pub levels: Vec<usize>,

@@ -111,23 +111,27 @@ pub fn gsd_update(
             (eps_t, inv.eps_prev.clone(), 0.0, 0.0)
         }
         Some(energy) => {
-            let mut guided = |x: &Tensor, level: usize| -> Result<(Tensor, f32)> {
-                let (g, e, eps) = guidance_gradient(
-                    ctx,
-                    x,
-                    ab(level),
-                    s.path,
-                    &mut |x| predict(x, level),
-                    &mut **energy,
-                )?;
+            let mut guided = |x: &Tensor,
+                              level: usize,
+                              eps_of: &mut dyn FnMut(&Tensor) -> Result<Tensor>|
+             -> Result<(Tensor, f32)> {
+                let (g, e, eps) =
+                    guidance_gradient(ctx, x, ab(level), s.path, eps_of, &mut **energy)?;
                 let _off = ctx.no_grad();
                 Ok((
                     guided_eps(ctx, &eps, &g, guidance_weight(ab(level), s.rho))?,
                     e,
                 ))
             };
-            let (f_t, e_t) = guided(&inv.x_t, t)?;
-            let (f_prev, e_prev) = guided(&inv.x_prev, t_prev)?;
+            let (f_t, e_t) = guided(&inv.x_t, t, &mut |x| predict(x, t))?;
+            // On the decoder path ε̂ is a constant, and the inversion's last step already
+            // predicted it at x_{t−τ}: one UNet call saved. The UNet path differentiates it.
+            let (f_prev, e_prev) = match s.path {
+                GuidancePath::Decoder => {
+                    guided(&inv.x_prev, t_prev, &mut |_| Ok(inv.eps_prev.clone()))?
+                }
+                GuidancePath::Unet => guided(&inv.x_prev, t_prev, &mut |x| predict(x, t_prev))?,
+            };
             (f_t, f_prev, e_t, e_prev)
         }
     };
