@@ -8,12 +8,13 @@ use common::gpu;
 use gsd::gpu::Gpu;
 use gsd::loss::depth::MonoDepth;
 use gsd::prior::mono_depth::{self, MonoDepthSource};
+use gsd::render::grads::add_assign_chunked;
 use gsd::scene::npy::{read_npy, save_npy_f32, write_npy_f64};
 use gsd::scene::synthetic;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::{DropSchedule, TrainConfig};
 use gsd::train::log::LogRecord;
-use gsd::train::regularise::{opacity_decay_f64, Regularisers};
+use gsd::train::regularise::opacity_decay_f64;
 use gsd::train::run::{self, TrainOptions};
 use gsd::train::trainer::Trainer;
 use std::path::{Path, PathBuf};
@@ -203,7 +204,8 @@ fn depth_loss_from_step_and_missing_maps() {
     let _ = std::fs::remove_dir_all(&opts.out);
 }
 
-/// The chunked sum (used for the shifted render's parameter gradients) with a binding limit
+/// The chunked sum of gradient buffers (the shifted render's and the GSD prior's per-frame
+/// parameter gradients) with a binding limit
 /// that forces ~100 chunks, and with the real limit: both exactly the CPU sum.
 #[test]
 fn chunked_add_assign_matches_the_cpu_sum() {
@@ -217,10 +219,9 @@ fn chunked_add_assign_matches_the_cpu_sum() {
         if let Some(l) = limit {
             gpu.info.max_storage_binding = l;
         }
-        let reg = Regularisers::new(&gpu);
         let (dst, src) = (gpu.buffer_from("dst", &a), gpu.buffer_from("src", &b));
         let mut enc = gpu.device.create_command_encoder(&Default::default());
-        reg.add_assign_chunked(&gpu, &mut enc, &dst, &src, n as u64);
+        add_assign_chunked(&gpu, &mut enc, &dst, &src, n as u64);
         gpu.queue.submit(Some(enc.finish()));
         let got: Vec<f32> = gpu.read(&dst, n);
         assert_eq!(got, want, "binding limit {limit:?}");

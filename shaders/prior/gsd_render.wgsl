@@ -7,7 +7,6 @@
 //              fit = [scale, shift, pixels, ok] (ok 0 with < 2 pixels or a constant map).
 // align_apply: the aligned metric depth of every pixel, 0 (no depth) where m = 0, the fit
 //              failed, or the fit gives no positive finite depth.
-// add_assign:  dst[i] += src[i] (summing per-frame Gaussian gradients).
 // rgba_to_planar:  one frame's [H*W*4] RGBA into frame f of an [F,3,H,W] tensor (RGB).
 // planar_add_rgba: the inverse: frame f of an [F,3,H,W] gradient added into the RGB
 //                  channels of a frame's [H*W*4] v_img (alpha untouched).
@@ -23,8 +22,6 @@ struct Params {
 @group(0) @binding(2) var<storage, read> depth: array<f32>;
 @group(0) @binding(3) var<storage, read_write> fit: array<f32>;
 @group(0) @binding(4) var<storage, read_write> aligned: array<f32>;
-@group(0) @binding(5) var<storage, read_write> dst: array<f32>;
-@group(0) @binding(6) var<storage, read> src: array<f32>;
 // [H*W*4] a frame's image (rgba_to_planar) or its v_img (planar_add_rgba)
 @group(0) @binding(7) var<storage, read> rgba: array<f32>;
 @group(0) @binding(8) var<storage, read_write> v_rgba: array<f32>;
@@ -128,17 +125,6 @@ fn align_apply(
         }
     }
     aligned[p] = d;
-}
-
-@compute @workgroup_size(256)
-fn add_assign(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-) {
-    let i = linear_id(wid, nwg, lid);
-    if (i >= P.dims.x) { return; }
-    dst[i] = dst[i] + src[i];
 }
 
 @compute @workgroup_size(256)

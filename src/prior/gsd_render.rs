@@ -32,7 +32,7 @@ use crate::render::raster::{new_stats, Frame, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::{Camera, RenderSettings};
 use anyhow::{ensure, Context, Result};
 use std::sync::Mutex;
-use wgpu::{BindingResource, Buffer};
+use wgpu::Buffer;
 
 const WGSL: &str = include_str!("../../shaders/prior/gsd_render.wgsl");
 const SHADER: &str = "prior/gsd_render";
@@ -240,7 +240,6 @@ pub struct GsdRender {
     depth_loss: DepthLoss,
     align_fit: wgpu::ComputePipeline,
     align_apply: wgpu::ComputePipeline,
-    add_assign: wgpu::ComputePipeline,
     to_planar: wgpu::ComputePipeline,
     add_planar: wgpu::ComputePipeline,
     scratch: Mutex<Option<Scratch>>,
@@ -260,7 +259,6 @@ impl GsdRender {
             depth_loss: DepthLoss::new(gpu),
             align_fit: p("align_fit"),
             align_apply: p("align_apply"),
-            add_assign: p("add_assign"),
             to_planar: p("rgba_to_planar"),
             add_planar: p("planar_add_rgba"),
             scratch: Mutex::new(None),
@@ -545,7 +543,7 @@ impl GsdRender {
                 &scratch.grads,
                 &scratch.stats,
             );
-            self.add_grads(gpu, splats, &scratch.grads, into);
+            into.add_from(gpu, &scratch.grads, splats);
         }
         Ok(())
     }
@@ -584,68 +582,6 @@ impl GsdRender {
         );
         Ok(())
     }
-
-    /// `into += g` for every parameter's gradient.
-    fn add_grads(&self, gpu: &Gpu, splats: &GpuSplats, g: &GpuGrads, into: &GpuGrads) {
-        let (n, k) = (splats.n as u64, 3 * splats.coeffs() as u64);
-        let mut enc = gpu.device.create_command_encoder(&Default::default());
-        for (d, s, len) in [
-            (&into.means, &g.means, 3 * n),
-            (&into.log_scales, &g.log_scales, 3 * n),
-            (&into.quats, &g.quats, 4 * n),
-            (&into.opacities, &g.opacities, n),
-            (&into.sh, &g.sh, k * n),
-        ] {
-            self.add_assign(gpu, &mut enc, d, s, len);
-        }
-        gpu.queue.submit(Some(enc.finish()));
-    }
-
-    /// Records `dst[..len] += src[..len]` in chunks that each fit one storage binding (the SH
-    /// gradients of a large model exceed one).
-    fn add_assign(
-        &self,
-        gpu: &Gpu,
-        enc: &mut wgpu::CommandEncoder,
-        dst: &Buffer,
-        src: &Buffer,
-        len: u64,
-    ) {
-        let align = gpu.device.limits().min_storage_buffer_offset_alignment as u64;
-        let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size);
-        // elements per chunk: a multiple of the offset alignment, at most 2²⁴ workgroups' worth
-        let per = ((limit / 4) / align * align).clamp(align, 1 << 30);
-        let mut off = 0;
-        while off < len {
-            let cnt = per.min(len - off);
-            let params = gpu.params(
-                "add_params",
-                &Params {
-                    dims: [cnt as u32, 0, 0, 0],
-                },
-            );
-            dispatch(
-                gpu,
-                enc,
-                &self.add_assign,
-                &[
-                    (0, params.as_entire_binding()),
-                    (5, region(dst, 4 * off, 4 * cnt)),
-                    (6, region(src, 4 * off, 4 * cnt)),
-                ],
-                cnt.div_ceil(WG) as u32,
-            );
-            off += cnt;
-        }
-    }
-}
-
-fn region(buf: &Buffer, offset: u64, size: u64) -> BindingResource<'_> {
-    BindingResource::Buffer(wgpu::BufferBinding {
-        buffer: buf,
-        offset,
-        size: std::num::NonZeroU64::new(size.max(4)),
-    })
 }
 
 /// The scratch buffers in `slot`, made anew when the model's size changed (densification).

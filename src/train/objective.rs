@@ -150,20 +150,8 @@ impl ScratchGrads {
     }
 
     /// `dst += self` for every parameter's gradient.
-    pub fn add_into(&self, gpu: &Gpu, reg: &Regularisers, dst: &GpuGrads, splats: &GpuSplats) {
-        let mut enc = gpu.device.create_command_encoder(&Default::default());
-        let (n, src) = (splats.n as u64, &self.grads);
-        let k = 3 * splats.coeffs() as u64;
-        for (d, s, len) in [
-            (&dst.means, &src.means, 3 * n),
-            (&dst.log_scales, &src.log_scales, 3 * n),
-            (&dst.quats, &src.quats, 4 * n),
-            (&dst.opacities, &src.opacities, n),
-            (&dst.sh, &src.sh, k * n),
-        ] {
-            reg.add_assign_chunked(gpu, &mut enc, d, s, len);
-        }
-        gpu.queue.submit(Some(enc.finish()));
+    pub fn add_into(&self, gpu: &Gpu, dst: &GpuGrads, splats: &GpuSplats) {
+        dst.add_from(gpu, &self.grads, splats);
     }
 }
 

@@ -250,7 +250,7 @@ impl Objective for Binocular {
             &sg.grads,
             &sg.stats,
         );
-        sg.add_into(gpu, cx.reg, grads, cx.splats);
+        sg.add_into(gpu, grads, cx.splats);
         Ok(())
     }
 

@@ -117,45 +117,6 @@ impl Regularisers {
         self.run(gpu, enc, &self.add_assign, &r, dst, Some(src));
     }
 
-    /// [`Self::add_assign`] over `len` elements in chunks that fit the storage-binding limit
-    /// (each chunk starts on a 256-byte boundary), for per-Gaussian gradient buffers of any size.
-    pub fn add_assign_chunked(
-        &self,
-        gpu: &Gpu,
-        enc: &mut wgpu::CommandEncoder,
-        dst: &Buffer,
-        src: &Buffer,
-        len: u64,
-    ) {
-        let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size) / 4;
-        let chunk = (limit / 64).max(1) * 64;
-        let mut start = 0u64;
-        while start < len {
-            let n = chunk.min(len - start);
-            let r = Reg {
-                n: n as u32,
-                ..Default::default()
-            };
-            let u = gpu.params("regularise", &r);
-            let part = |b| {
-                wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: b,
-                    offset: 4 * start,
-                    size: std::num::NonZeroU64::new(4 * n),
-                })
-            };
-            let bindings = [(0, u.as_entire_binding()), (1, part(dst)), (2, part(src))];
-            dispatch(
-                gpu,
-                enc,
-                &self.add_assign,
-                &bindings,
-                (n as u32).div_ceil(256),
-            );
-            start += n;
-        }
-    }
-
     fn run(
         &self,
         gpu: &Gpu,

@@ -1,0 +1,82 @@
+//! Summing per-Gaussian gradient buffers on the device (shaders/render/grads.wgsl): the GSD
+//! prior's per-frame gradients and the trainer's per-objective ones both add into the step's.
+
+use super::raster::{GpuGrads, GpuSplats};
+use crate::gpu::{dispatch, Gpu};
+use wgpu::{BindingResource, Buffer};
+
+const WGSL: &str = include_str!("../../shaders/render/grads.wgsl");
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    _pad: [u32; 3],
+}
+
+/// Records `dst[..len] += src[..len]` (f32) in chunks that each fit one storage binding and
+/// start on the device's offset alignment: the SH gradients of a large model exceed one
+/// binding.
+pub fn add_assign_chunked(
+    gpu: &Gpu,
+    enc: &mut wgpu::CommandEncoder,
+    dst: &Buffer,
+    src: &Buffer,
+    len: u64,
+) {
+    let pipeline = gpu.pipeline("render/grads", WGSL, "add_assign");
+    let align = (gpu.device.limits().min_storage_buffer_offset_alignment as u64 / 4).max(1);
+    let limit = gpu.info.max_storage_binding.min(gpu.info.max_buffer_size) / 4;
+    let per = (limit / align * align).clamp(align, 1 << 30);
+    let mut off = 0;
+    while off < len {
+        let n = per.min(len - off);
+        let params = gpu.params(
+            "grads add",
+            &Params {
+                n: n as u32,
+                _pad: [0; 3],
+            },
+        );
+        dispatch(
+            gpu,
+            enc,
+            &pipeline,
+            &[
+                (0, params.as_entire_binding()),
+                (1, region(dst, off, n)),
+                (2, region(src, off, n)),
+            ],
+            n.div_ceil(256) as u32,
+        );
+        off += n;
+    }
+}
+
+/// Elements [first, first + n) of an f32 buffer as a binding.
+fn region(buf: &Buffer, first: u64, n: u64) -> BindingResource<'_> {
+    BindingResource::Buffer(wgpu::BufferBinding {
+        buffer: buf,
+        offset: 4 * first,
+        size: std::num::NonZeroU64::new(4 * n),
+    })
+}
+
+impl GpuGrads {
+    /// `self += src` for every per-Gaussian parameter's gradient (the 2-D `proj2d` one is
+    /// per view and left alone), submitted at once.
+    pub fn add_from(&self, gpu: &Gpu, src: &GpuGrads, splats: &GpuSplats) {
+        let (n, k) = (splats.n as u64, 3 * splats.coeffs() as u64);
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        for (d, s, len) in [
+            (&self.means, &src.means, 3 * n),
+            (&self.log_scales, &src.log_scales, 3 * n),
+            (&self.quats, &src.quats, 4 * n),
+            (&self.opacities, &src.opacities, n),
+            (&self.sh, &src.sh, k * n),
+        ] {
+            add_assign_chunked(gpu, &mut enc, d, s, len);
+        }
+        gpu.queue.submit(Some(enc.finish()));
+    }
+}
