@@ -9,7 +9,11 @@
 //! - `unet tiny`: the fixture config (tests/fixtures/svd/unet), B=1, 3 frames of 12×16 latents;
 //!   `unet full`: the published img2vid-xt config, one call at 2 frames of 256×256 px (latent
 //!   32×32; the goal is vs_gemm ≥ 0.5); `unet plan`: the peak device memory a 14-frame
-//!   576×1024 call needs by the plan below, computed from the shapes (not run);
+//!   576×1024 call needs by the plan below, computed from the shapes (not run), and the frame
+//!   tiles it runs in; `unet tiled`: the same call in tiles of one frame (what that size needs
+//!   on a 128 MiB binding, here forced by `tile_bytes`) against the untiled call: time ratio,
+//!   largest buffer and the outputs' relative difference (tiny always; full with
+//!   SVD_BENCH_FULL=1 and SVD_BENCH_TILED=1, ~10 min more on lavapipe);
 //! - `vae tiny|full`: encode (posterior mean), decode (2 frames as one video) and encode with
 //!   the input gradient through `encode_checkpointed` (what the GSD loop needs), 2 frames of
 //!   64×64 (tiny) or SVD_BENCH_VAE_SIZE² px (full, default 256);
@@ -170,6 +174,62 @@ fn unet_case(
     gflops
 }
 
+/// One UNet call untiled and in tiles of one frame, on fresh contexts over the same adapter.
+fn unet_tiled_case(
+    gpu: &Arc<gsd::gpu::Gpu>,
+    name: &str,
+    config: &UNetSpatioTemporalConfig,
+    weights: &Weights,
+    (b, f, h, w): (usize, usize, usize, usize),
+) {
+    let run = |tile_bytes: Option<u64>| -> (Vec<f32>, f64, u64, usize) {
+        let opts = gsd::nn::CtxOptions {
+            tile_bytes,
+            ..Default::default()
+        };
+        let ctx = Ctx::with_options(gpu.clone(), opts);
+        let model = UNetSpatioTemporalConditionModel::new(&ctx, config, weights).expect("builds");
+        let per_tile = model.frames_per_tile(&ctx, h, w).unwrap();
+        let sample = ctx
+            .from_slice(&values(b * f * 8 * h * w, 1), &[b, f, 8, h, w])
+            .unwrap();
+        let dc = config.levels().unwrap().cross_dim[0];
+        let context = ctx.from_slice(&values(b * dc, 2), &[b, 1, dc]).unwrap();
+        let ids: Vec<f32> = (0..b).flat_map(|_| [6.0, 127.0, 0.02]).collect();
+        let _ng = ctx.no_grad();
+        let t = time(&ctx, 1, &|| {
+            model
+                .forward(&ctx, &sample, &vec![0.4; b], &context, &ids)
+                .unwrap()
+        });
+        let y = model
+            .forward(&ctx, &sample, &vec![0.4; b], &context, &ids)
+            .unwrap();
+        let largest = ctx.pool_stats().largest_bytes;
+        (ctx.to_vec(&y), t.ms, largest, per_tile)
+    };
+    let (y0, ms0, big0, _) = run(None);
+    let probe = Ctx::new(gpu.clone());
+    let frame = UNetSpatioTemporalConditionModel::new(&probe, config, &Weights::shapes_only())
+        .expect("builds")
+        .frame_bytes(h, w);
+    drop(probe);
+    let (y1, ms1, big1, per_tile) = run(Some(frame));
+    let (num, den) = y0.iter().zip(&y1).fold((0f64, 0f64), |(n, d), (&a, &b)| {
+        let (a, b) = (a as f64, b as f64);
+        (n + (a - b) * (a - b), d + a * a)
+    });
+    println!(
+        "svd unet tiled {name} b={b} f={f} latent={h}x{w} frames_per_tile={per_tile} ms={ms1:.1} \
+         untiled_ms={ms0:.1} ratio={:.3} largest_buffer_mib={:.2} untiled_largest_mib={:.2} \
+         rel_diff={:.1e}",
+        ms1 / ms0,
+        big1 as f64 / (1 << 20) as f64,
+        big0 as f64 / (1 << 20) as f64,
+        (num / den.max(1e-30)).sqrt()
+    );
+}
+
 /// One more call with each op kind timed on its own (a sync at both edges of every GEMM,
 /// conv, attention and norm, so slower than the timed calls): where the time goes.
 fn op_kinds(ctx: &Ctx, what: &str, f: &dyn Fn() -> Tensor) {
@@ -206,6 +266,7 @@ fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
     let tiny = UNetSpatioTemporalConfig::from_json(tiny_text).unwrap();
     let tiny_w = Weights::random(1);
     unet_case(ctx, "tiny", &tiny, &tiny_w, (1, 3, 12, 16), (runs, gemm));
+    unet_tiled_case(&ctx.gpu, "tiny", &tiny, &tiny_w, (1, 3, 12, 16));
     let full = UNetSpatioTemporalConfig::published();
     let (wb, params) = weight_bytes(ctx, &full, true);
     let plan = planned_peak(ctx, &full, true, (14, 72, 128));
@@ -229,6 +290,10 @@ fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
         let side = env_usize("SVD_BENCH_FULL_LATENT", 32);
         let ratio = unet_case(ctx, "full", &full, &weights, (1, 2, side, side), (1, gemm)) / gemm;
         println!("svd unet full / gemm gflops ratio={ratio:.2} (goal >= 0.5)");
+        if std::env::var("SVD_BENCH_TILED").is_ok_and(|v| v == "1") {
+            ctx.trim_pool();
+            unet_tiled_case(&ctx.gpu, "full", &full, &weights, (1, 2, side, side));
+        }
     }
 }
 
