@@ -84,7 +84,7 @@ pub struct VideoArgs {
     pub min_guidance: f64,
     #[arg(long, default_value_t = 3.0)]
     pub max_guidance: f64,
-    /// Frames decoded at a time (default: all).
+    /// Frames decoded at a time (default: all, or as many as fit one buffer of the adapter).
     #[arg(long)]
     pub decode_chunk_size: Option<usize>,
     /// Video size WIDTHxHEIGHT, multiples of 8.

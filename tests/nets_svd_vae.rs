@@ -374,7 +374,10 @@ fn full_size_vae_requests_exactly_the_published_keys() {
         serde_json::from_str(&std::fs::read_to_string(d.join("vae_params.json")).unwrap()).unwrap();
     let ctx = ctx();
     let w = Weights::shapes_only();
-    AutoencoderKLTemporalDecoder::new(&ctx, &config, &w).unwrap();
+    let vae = AutoencoderKLTemporalDecoder::new(&ctx, &config, &w).unwrap();
+    // at 576×1024 the widest decoder tensor is the last up block's input: the 256-channel
+    // upsampled output of the block before, at full resolution
+    assert_eq!(vae.decode_frame_bytes(72, 128), 4 * 256 * 576 * 1024);
     let requested = w.requested();
     let got: BTreeMap<String, Vec<usize>> = requested.iter().cloned().collect();
     assert_eq!(got.len(), requested.len(), "a key was requested twice");

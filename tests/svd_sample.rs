@@ -254,5 +254,37 @@ fn gsd_video_writes_frames_and_matches_the_library() {
     ])
     .unwrap_err();
     assert!(format!("{e:#}").contains("multiples"), "{e:#}");
+
+    // sizes whose decoding cannot fit this adapter's buffers are refused before sampling:
+    // the fixture VAE's widest decoder tensor is 64 channels at full resolution
+    let side = |scale: f64| {
+        let px = ctx.tile_bytes() as f64 / (4.0 * 64.0) * scale;
+        let s = (px.sqrt() as usize).div_ceil(8) * 8;
+        format!("{s}x{s}")
+    };
+    let video_at = |size: &str, extra: &[&str]| {
+        let mut args = vec![
+            "video",
+            "--image",
+            image.to_str().unwrap(),
+            "--weights",
+            dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--frames",
+            "3",
+            "--size",
+            size,
+        ];
+        args.extend_from_slice(extra);
+        format!("{:#}", gsd(&args).unwrap_err())
+    };
+    let e = video_at(&side(1.3), &[]);
+    assert!(e.contains("one decoded frame needs"), "{e}");
+    let e = video_at(&side(0.7), &["--decode-chunk-size", "2"]);
+    assert!(
+        e.contains("--decode-chunk-size 2") && e.contains("at most 1 fit"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

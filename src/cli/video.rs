@@ -78,6 +78,12 @@ pub fn run(adapter: Option<&str>, a: &VideoArgs) -> Result<()> {
         "--size {w}x{h}: both sides must be multiples of the VAE's {d}"
     );
     let frames = a.frames.unwrap_or(pipe.unet.config.num_frames).max(1);
+    // sizes this adapter cannot hold fail here, not after the sampling
+    let (lh, lw) = (h / d, w / d);
+    pipe.unet
+        .frames_per_tile(&ctx, lh, lw)
+        .with_context(|| format!("--size {w}x{h}"))?;
+    let chunk = decode_chunk(&ctx, &pipe, a.decode_chunk_size, frames, (w, h))?;
     let settings = SampleSettings {
         conditioning: SvdConditioning {
             fps: a.fps,
@@ -108,9 +114,53 @@ pub fn run(adapter: Option<&str>, a: &VideoArgs) -> Result<()> {
         out.save(p, None)
             .with_context(|| format!("writing {}", p.display()))?;
     }
-    let chunk = a.decode_chunk_size.unwrap_or(frames).max(1);
     let video = ctx.to_vec(&decode_frames(&ctx, &pipe, &latents, chunk)?);
     write_frames(&a.out, &video, frames, w, h, a.fps)
+}
+
+/// Frames decoded at a time: `asked`, else all of them (the pipeline's default) where they
+/// fit one buffer of this adapter, else as many as fit (said on stderr: frames in different
+/// chunks do not see each other, as with diffusers' `decode_chunk_size`).
+fn decode_chunk(
+    ctx: &Ctx,
+    pipe: &SvdPipeline,
+    asked: Option<usize>,
+    frames: usize,
+    (w, h): (usize, usize),
+) -> Result<usize> {
+    let d = pipe.downscale();
+    let per_frame = pipe.vae.decode_frame_bytes(h / d, w / d);
+    let budget = ctx.tile_bytes();
+    let fit = (budget / per_frame.max(1)) as usize;
+    ensure!(
+        fit >= 1,
+        "--size {w}x{h}: one decoded frame needs {} MiB in the VAE decoder's widest layer, \
+         above the {} MiB one buffer may hold on this adapter ({}); choose a smaller --size",
+        per_frame >> 20,
+        budget >> 20,
+        ctx.gpu.info.name
+    );
+    match asked {
+        Some(n) => {
+            ensure!(
+                n.max(1) <= fit,
+                "--decode-chunk-size {n}: {n} frames of {w}x{h} need {} MiB in the VAE \
+                 decoder's widest layer, above the {} MiB one buffer may hold on this adapter; \
+                 at most {fit} fit",
+                (n as u64 * per_frame) >> 20,
+                budget >> 20
+            );
+            Ok(n.max(1))
+        }
+        None if fit >= frames => Ok(frames),
+        None => {
+            eprintln!(
+                "decoding {fit} frame(s) at a time: all {frames} at {w}x{h} would exceed one \
+                 buffer on this adapter (--decode-chunk-size sets it)"
+            );
+            Ok(fit)
+        }
+    }
 }
 
 /// Frames [F, 3, H, W] in [0, 1] as `OUT_frames/frame_NNNN.png` and the video `out`.

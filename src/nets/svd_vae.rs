@@ -511,6 +511,26 @@ pub struct AutoencoderKLTemporalDecoder {
 }
 
 impl AutoencoderKLTemporalDecoder {
+    /// Bytes of the decoder's widest per-frame activation (f32) for h×w latents: an up
+    /// block's input or its upsampled output (at SVD's 576×1024, 256 channels at full
+    /// resolution: 604 MB). A chunk of n frames holds n of them in one buffer.
+    pub fn decode_frame_bytes(&self, h: usize, w: usize) -> u64 {
+        let bc = &self.config.block_out_channels;
+        let (mut hh, mut ww) = (h as u64, w as u64);
+        let mut prev = *bc.last().expect("a block") as u64;
+        let mut widest = prev * hh * ww;
+        for (i, &out) in bc.iter().rev().enumerate() {
+            let out = out as u64;
+            widest = widest.max(prev.max(out) * hh * ww);
+            if i + 1 < bc.len() {
+                (hh, ww) = (2 * hh, 2 * ww);
+                widest = widest.max(out * hh * ww);
+            }
+            prev = out;
+        }
+        4 * widest
+    }
+
     /// Builds from `weights`; fails listing every missing, unexpected or mis-shaped key.
     pub fn new(
         ctx: &Ctx,
