@@ -172,26 +172,20 @@ fn gsd_video_writes_frames_and_matches_the_library() {
     let out = dir.join("out/clip.mp4");
     let lat = dir.join("latents.safetensors");
     let image = svd("sample/image.png");
-    let args = [
-        "video",
-        "--image",
-        image.to_str().unwrap(),
-        "--weights",
-        dir.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--frames",
-        "3",
-        "--steps",
-        "2",
-        "--size",
-        "40x24",
-        "--seed",
-        "5",
-        "--save-latents",
-        lat.to_str().unwrap(),
-    ];
-    gsd(&args).unwrap();
+    // `gsd video` on the fixture pipeline, 3 frames at `size`, plus `extra`
+    let video_args = |size: &str, extra: &[&str]| -> Vec<String> {
+        let mut args: Vec<String> = ["video", "--image"].map(String::from).to_vec();
+        args.push(image.display().to_string());
+        args.extend(["--weights".into(), dir.display().to_string()]);
+        args.extend(["--out".into(), out.display().to_string()]);
+        args.extend(["--frames", "3", "--size", size].map(String::from));
+        args.extend(extra.iter().map(|a| a.to_string()));
+        args
+    };
+    let run = |args: &[String]| gsd(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut args = video_args("40x24", &["--steps", "2", "--seed", "5", "--save-latents"]);
+    args.push(lat.display().to_string());
+    run(&args).unwrap();
     let frames = dir.join("out/clip_frames");
     for f in 0..3 {
         let p = frames.join(format!("frame_{f:04}.png"));
@@ -257,31 +251,15 @@ fn gsd_video_writes_frames_and_matches_the_library() {
 
     // sizes whose decoding cannot fit this adapter's buffers are refused before sampling:
     // the fixture VAE's widest decoder tensor is 64 channels at full resolution
-    let side = |scale: f64| {
+    let side = |scale: f64| -> String {
         let px = ctx.tile_bytes() as f64 / (4.0 * 64.0) * scale;
         let s = (px.sqrt() as usize).div_ceil(8) * 8;
         format!("{s}x{s}")
     };
-    let video_at = |size: &str, extra: &[&str]| {
-        let mut args = vec![
-            "video",
-            "--image",
-            image.to_str().unwrap(),
-            "--weights",
-            dir.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--frames",
-            "3",
-            "--size",
-            size,
-        ];
-        args.extend_from_slice(extra);
-        format!("{:#}", gsd(&args).unwrap_err())
-    };
-    let e = video_at(&side(1.3), &[]);
+    let e = format!("{:#}", run(&video_args(&side(1.3), &[])).unwrap_err());
     assert!(e.contains("one decoded frame needs"), "{e}");
-    let e = video_at(&side(0.7), &["--decode-chunk-size", "2"]);
+    let e = run(&video_args(&side(0.7), &["--decode-chunk-size", "2"])).unwrap_err();
+    let e = format!("{e:#}");
     assert!(
         e.contains("--decode-chunk-size 2") && e.contains("at most 1 fit"),
         "{e}"
