@@ -13,7 +13,7 @@
 //!   tiles it runs in; `unet tiled`: the same call in tiles of one frame (what that size needs
 //!   on a 128 MiB binding, here forced by `tile_bytes`) against the untiled call: time ratio,
 //!   largest buffer and the outputs' relative difference (tiny always; full with
-//!   SVD_BENCH_FULL=1 and SVD_BENCH_TILED=1, ~10 min more on lavapipe);
+//!   SVD_BENCH_FULL=1 and SVD_BENCH_TILED=1, ~7 min more on lavapipe);
 //! - `vae tiny|full`: encode (posterior mean), decode (2 frames as one video) and encode with
 //!   the input gradient through `encode_checkpointed` (what the GSD loop needs), 2 frames of
 //!   64×64 (tiny) or SVD_BENCH_VAE_SIZE² px (full, default 256);
@@ -133,6 +133,39 @@ fn large_gemm(ctx: &Ctx, runs: usize) -> f64 {
     gflops
 }
 
+/// Seeded UNet inputs for [B, F, 8, h, w] latents: sample, image embedding, c_noise 0.4 and
+/// added_time_ids [6, 127, 0.02] per sample.
+struct UnetInputs {
+    sample: Tensor,
+    context: Tensor,
+    timesteps: Vec<f32>,
+    ids: Vec<f32>,
+}
+
+impl UnetInputs {
+    fn seeded(
+        ctx: &Ctx,
+        config: &UNetSpatioTemporalConfig,
+        (b, f, h, w): (usize, usize, usize, usize),
+    ) -> UnetInputs {
+        let dc = config.levels().unwrap().cross_dim[0];
+        UnetInputs {
+            sample: ctx
+                .from_slice(&values(b * f * 8 * h * w, 1), &[b, f, 8, h, w])
+                .unwrap(),
+            context: ctx.from_slice(&values(b * dc, 2), &[b, 1, dc]).unwrap(),
+            timesteps: vec![0.4; b],
+            ids: (0..b).flat_map(|_| [6.0, 127.0, 0.02]).collect(),
+        }
+    }
+
+    fn call(&self, ctx: &Ctx, model: &UNetSpatioTemporalConditionModel) -> Tensor {
+        model
+            .forward(ctx, &self.sample, &self.timesteps, &self.context, &self.ids)
+            .unwrap()
+    }
+}
+
 fn unet_case(
     ctx: &Ctx,
     name: &str,
@@ -146,17 +179,9 @@ fn unet_case(
     let model = UNetSpatioTemporalConditionModel::new(ctx, config, weights).expect("builds");
     ctx.sync();
     let load_s = t.elapsed().as_secs_f64();
-    let sample = ctx
-        .from_slice(&values(b * f * 8 * h * w, 1), &[b, f, 8, h, w])
-        .unwrap();
-    let dc = config.levels().unwrap().cross_dim[0];
-    let context = ctx.from_slice(&values(b * dc, 2), &[b, 1, dc]).unwrap();
-    let ids: Vec<f32> = (0..b).flat_map(|_| [6.0, 127.0, 0.02]).collect();
-    let ts = vec![0.4; b];
+    let inputs = UnetInputs::seeded(ctx, config, (b, f, h, w));
     let _ng = ctx.no_grad();
-    let timing = time(ctx, runs, &|| {
-        model.forward(ctx, &sample, &ts, &context, &ids).unwrap()
-    });
+    let timing = time(ctx, runs, &|| inputs.call(ctx, &model));
     let planned = planned_peak(ctx, config, weights.f16, (b * f, h, w));
     let what = format!("unet {name} b={b} f={f} latent={h}x{w}");
     let gflops = report(
@@ -167,9 +192,7 @@ fn unet_case(
         &format!(" planned_peak_mib={} load_s={load_s:.1}", planned >> 20),
     );
     if std::env::var("SVD_BENCH_OPS").is_ok_and(|v| v == "1") {
-        op_kinds(ctx, &what, &|| {
-            model.forward(ctx, &sample, &ts, &context, &ids).unwrap()
-        });
+        op_kinds(ctx, &what, &|| inputs.call(ctx, &model));
     }
     gflops
 }
@@ -189,32 +212,23 @@ fn unet_tiled_case(
         };
         let ctx = Ctx::with_options(gpu.clone(), opts);
         let model = UNetSpatioTemporalConditionModel::new(&ctx, config, weights).expect("builds");
-        let per_tile = model.frames_per_tile(&ctx, h, w).unwrap();
-        let sample = ctx
-            .from_slice(&values(b * f * 8 * h * w, 1), &[b, f, 8, h, w])
-            .unwrap();
-        let dc = config.levels().unwrap().cross_dim[0];
-        let context = ctx.from_slice(&values(b * dc, 2), &[b, 1, dc]).unwrap();
-        let ids: Vec<f32> = (0..b).flat_map(|_| [6.0, 127.0, 0.02]).collect();
+        let per_tile = config.frames_per_tile(&ctx, h, w).unwrap();
+        let inputs = UnetInputs::seeded(&ctx, config, (b, f, h, w));
         let _ng = ctx.no_grad();
-        let t = time(&ctx, 1, &|| {
-            model
-                .forward(&ctx, &sample, &vec![0.4; b], &context, &ids)
-                .unwrap()
-        });
-        let y = model
-            .forward(&ctx, &sample, &vec![0.4; b], &context, &ids)
-            .unwrap();
+        // the warm-up's output is the one compared; then one timed call
+        ctx.sync();
+        ctx.trim_pool();
+        let y = inputs.call(&ctx, &model);
+        ctx.sync();
+        let t = Instant::now();
+        drop(inputs.call(&ctx, &model));
+        ctx.sync();
+        let ms = t.elapsed().as_secs_f64() * 1e3;
         let largest = ctx.pool_stats().largest_bytes;
-        (ctx.to_vec(&y), t.ms, largest, per_tile)
+        (ctx.to_vec(&y), ms, largest, per_tile)
     };
     let (y0, ms0, big0, _) = run(None);
-    let probe = Ctx::new(gpu.clone());
-    let frame = UNetSpatioTemporalConditionModel::new(&probe, config, &Weights::shapes_only())
-        .expect("builds")
-        .frame_bytes(h, w);
-    drop(probe);
-    let (y1, ms1, big1, per_tile) = run(Some(frame));
+    let (y1, ms1, big1, per_tile) = run(Some(config.frame_bytes(h, w)));
     let (num, den) = y0.iter().zip(&y1).fold((0f64, 0f64), |(n, d), (&a, &b)| {
         let (a, b) = (a as f64, b as f64);
         (n + (a - b) * (a - b), d + a * a)
@@ -271,9 +285,7 @@ fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
     let (wb, params) = weight_bytes(ctx, &full, true);
     let plan = planned_peak(ctx, &full, true, (14, 72, 128));
     // frame tiles at that size: each under the tile budget, so no buffer above the binding
-    let shapes = UNetSpatioTemporalConditionModel::new(ctx, &full, &Weights::shapes_only());
-    let shapes = shapes.expect("the published config builds");
-    let per_tile = shapes.frames_per_tile(ctx, 72, 128).unwrap();
+    let per_tile = full.frames_per_tile(ctx, 72, 128).unwrap();
     let info = &ctx.gpu.info;
     println!(
         "svd unet plan f=14 576x1024 (latent 72x128) params={params} weights_mib={} \
@@ -282,7 +294,7 @@ fn unet_cases(ctx: &Ctx, runs: usize, gemm: f64, full_cases: bool) {
         wb >> 20,
         plan >> 20,
         unet_flops(&full, 1, 14, 72, 128) / 1e9,
-        (per_tile.min(14) as u64 * shapes.frame_bytes(72, 128)) >> 20,
+        (per_tile.min(14) as u64 * full.frame_bytes(72, 128)) >> 20,
         info.max_storage_binding.min(info.max_buffer_size) >> 20
     );
     if full_cases {

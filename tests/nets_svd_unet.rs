@@ -102,15 +102,13 @@ fn unet_matches_diffusers_f32() {
 /// tiles), one frame per tile; no buffer above the tile budget.
 #[test]
 fn unet_in_frame_tiles_matches_diffusers() {
-    let probe = ctx();
-    let shapes =
-        UNetSpatioTemporalConditionModel::new(&probe, &tiny_config(), &tiny_weights()).unwrap();
+    let config = tiny_config();
     for (case, (h, w), per_tile) in [
         ("f32_b2f3_12x16", (12, 16), 3),
         ("f32_b2f3_12x16", (12, 16), 2),
         ("f32_b1f2_11x15", (11, 15), 1),
     ] {
-        let budget = per_tile * shapes.frame_bytes(h, w);
+        let budget = per_tile * config.frame_bytes(h, w);
         let ctx = Ctx::with_options(
             common::gpu(),
             CtxOptions {
@@ -119,10 +117,9 @@ fn unet_in_frame_tiles_matches_diffusers() {
                 ..Default::default()
             },
         );
-        let model =
-            UNetSpatioTemporalConditionModel::new(&ctx, &tiny_config(), &tiny_weights()).unwrap();
+        let model = UNetSpatioTemporalConditionModel::new(&ctx, &config, &tiny_weights()).unwrap();
         assert_eq!(
-            model.frames_per_tile(&ctx, h, w).unwrap(),
+            config.frames_per_tile(&ctx, h, w).unwrap(),
             per_tile as usize
         );
         ctx.trim_pool();

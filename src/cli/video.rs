@@ -81,6 +81,7 @@ pub fn run(adapter: Option<&str>, a: &VideoArgs) -> Result<()> {
     // sizes this adapter cannot hold fail here, not after the sampling
     let (lh, lw) = (h / d, w / d);
     pipe.unet
+        .config
         .frames_per_tile(&ctx, lh, lw)
         .with_context(|| format!("--size {w}x{h}"))?;
     let chunk = decode_chunk(&ctx, &pipe, a.decode_chunk_size, frames, (w, h))?;

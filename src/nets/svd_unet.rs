@@ -173,6 +173,40 @@ impl UNetSpatioTemporalConfig {
     pub fn time_ids(&self) -> usize {
         self.projection_class_embeddings_input_dim / self.addition_time_embed_dim
     }
+
+    /// Bytes of the widest per-frame activation at h×w latents (f32): an up block's input,
+    /// the level's skip and the state from below concatenated, with the one-pixel border a
+    /// 3×3 conv pads it by when it runs in row bands. Every layer's other buffers
+    /// are at most that wide per frame (feed-forward projections and conv column matrices
+    /// split themselves).
+    pub fn frame_bytes(&self, h: usize, w: usize) -> u64 {
+        let ch = &self.block_out_channels;
+        let n = ch.len();
+        let (mut hh, mut ww) = (h, w);
+        let mut widest = 0u64;
+        for i in 0..n {
+            let below = ch[(i + 1).min(n - 1)].max(ch[i]);
+            let skip = ch[i].max(ch[i.saturating_sub(1)]);
+            widest = widest.max(((below + skip) * (hh + 2) * (ww + 2) * 4) as u64);
+            (hh, ww) = (hh.div_ceil(2), ww.div_ceil(2));
+        }
+        widest
+    }
+
+    /// The UNet's frames per tile at h×w latents: as many as keep [`Self::frame_bytes`] under
+    /// [`crate::nn::CtxOptions::tile_bytes`].
+    pub fn frames_per_tile(&self, ctx: &Ctx, h: usize, w: usize) -> Result<usize> {
+        let widest = self.frame_bytes(h, w);
+        let fit = ctx.tile_bytes() / widest.max(1);
+        ensure!(
+            fit >= 1,
+            "one frame of {h}×{w} latents needs {} MiB in the UNet's widest layer, above the \
+             {} MiB one buffer may hold on this adapter",
+            widest >> 20,
+            ctx.tile_bytes() >> 20
+        );
+        Ok(fit as usize)
+    }
 }
 
 /// diffusers' `get_timestep_embedding` with `flip_sin_to_cos=True`, `downscale_freq_shift=0`
@@ -217,11 +251,6 @@ impl TimestepEmbedding {
         let h = ctx.silu(&self.linear_1.forward(ctx, x)?)?;
         self.linear_2.forward(ctx, &h)
     }
-}
-
-/// Bytes one buffer may take ([`crate::nn::CtxOptions::tile_bytes`]).
-fn buffer_budget(ctx: &Ctx) -> u64 {
-    ctx.tile_bytes()
 }
 
 /// `f` applied to row blocks of `x` (split along axis 0) so that no block's widest
@@ -319,7 +348,7 @@ impl GegluFeedForward {
 
     /// x [..., dim] → [..., dim_out].
     pub fn forward(&self, ctx: &Ctx, x: &Tensor) -> Result<Tensor> {
-        self.forward_within(ctx, x, buffer_budget(ctx))
+        self.forward_within(ctx, x, ctx.tile_bytes())
     }
 
     /// [`GegluFeedForward::forward`] with the projection in row blocks of at most `budget`
@@ -920,7 +949,7 @@ impl UNetSpatioTemporalConditionModel {
             image_only: &image_only,
         };
         let x = ctx.reshape(sample, &[b * f, s[2], h, w])?;
-        let ranges = tile_ranges(b, f, self.frames_per_tile(ctx, h, w)?);
+        let ranges = tile_ranges(b, f, self.config.frames_per_tile(ctx, h, w)?);
         let x = Tiles::split(ctx, &x, f, &ranges)?;
         let mut x = x.map(|p, _, _| self.conv_in.forward(ctx, p))?;
         let mut skips = vec![x.clone()];
@@ -944,39 +973,5 @@ impl UNetSpatioTemporalConditionModel {
             self.conv_out.forward(ctx, &p)
         })?;
         ctx.reshape(&y.join(ctx)?, &[b, f, self.config.out_channels, h, w])
-    }
-
-    /// Bytes of the widest per-frame activation at h×w latents (f32): an up block's input,
-    /// the level's skip and the state from below concatenated, with the one-pixel border a
-    /// 3×3 conv pads it by when it runs in row bands. Every layer's other buffers
-    /// are at most that wide per frame (feed-forward projections and conv column matrices
-    /// split themselves).
-    pub fn frame_bytes(&self, h: usize, w: usize) -> u64 {
-        let ch = &self.config.block_out_channels;
-        let n = ch.len();
-        let (mut hh, mut ww) = (h, w);
-        let mut widest = 0u64;
-        for i in 0..n {
-            let below = ch[(i + 1).min(n - 1)].max(ch[i]);
-            let skip = ch[i].max(ch[i.saturating_sub(1)]);
-            widest = widest.max(((below + skip) * (hh + 2) * (ww + 2) * 4) as u64);
-            (hh, ww) = (hh.div_ceil(2), ww.div_ceil(2));
-        }
-        widest
-    }
-
-    /// Frames per tile at h×w latents: as many as keep [`Self::frame_bytes`] under
-    /// [`crate::nn::CtxOptions::tile_bytes`].
-    pub fn frames_per_tile(&self, ctx: &Ctx, h: usize, w: usize) -> Result<usize> {
-        let widest = self.frame_bytes(h, w);
-        let fit = ctx.tile_bytes() / widest.max(1);
-        ensure!(
-            fit >= 1,
-            "one frame of {h}×{w} latents needs {} MiB in the UNet's widest layer, above the \
-             {} MiB one buffer may hold on this adapter",
-            widest >> 20,
-            ctx.tile_bytes() >> 20
-        );
-        Ok(fit as usize)
     }
 }

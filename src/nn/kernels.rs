@@ -34,7 +34,6 @@ pub(crate) fn to_f16(src: &str, alias: &str) -> String {
     )
 }
 
-/// Every source as compiled (specialisations included), for validation.
 /// `RUN` of the elementwise and copy kernels on CPU adapters.
 pub(crate) const CPU_RUN: usize = 16;
 
@@ -55,6 +54,7 @@ fn with_run(name: &str, src: &str, run: usize) -> (String, String) {
     (run_name(name, run), run_source(src, run))
 }
 
+/// Every source as compiled (specialisations included), for validation.
 pub fn shader_sources() -> Vec<(String, String)> {
     let mut v = vec![
         ("nn/elementwise".to_string(), ELEMENTWISE.to_string()),
