@@ -28,6 +28,7 @@ use crate::rng::Rng;
 use crate::splat::Splats;
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 use std::path::Path;
 
 /// How frames become latents for the oracle.
@@ -133,7 +134,21 @@ pub struct OraclePrior {
     vae: Option<AutoencoderKLTemporalDecoder>,
     alphas_cumprod: Vec<f32>,
     frames: usize,
+    /// z_ref and s of the trajectories seen so far ([`OraclePrior::reference`]).
+    refs: RefCell<RefCache>,
 }
+
+/// The reference latents of past trajectories, by the cameras and settings that made them.
+/// A trajectory between two train views is fixed by the pair, so a few-shot run sees at most
+/// N(N − 1) of them and would otherwise render and encode the same reference every step.
+#[derive(Default)]
+struct RefCache {
+    entries: Vec<(String, Tensor, f64)>,
+    bytes: u64,
+}
+
+/// Device memory the cache may hold; later trajectories are rendered each time.
+const REF_CACHE_BYTES: u64 = 256 << 20;
 
 /// The tiny SVD's clip length (its UNet config's num_frames), the oracle's default n.
 const TINY_FRAMES: usize = 4;
@@ -166,7 +181,31 @@ impl OraclePrior {
             vae: vae.filter(|_| cfg.latent == OracleLatent::Vae),
             alphas_cumprod: sched.alphas_cumprod.clone(),
             frames: TINY_FRAMES,
+            refs: RefCell::default(),
         })
+    }
+
+    /// z_ref of the trajectory and its spread s, from the cache when it was seen before (the
+    /// same cameras and settings render the same reference, bit for bit).
+    fn reference(&self, ctx: &Ctx, s: &GsdSettings, traj: &Trajectory) -> Result<(Tensor, f64)> {
+        let key = format!("{:?}|{:?}|{:?}", traj.cams, traj.settings, s.encode_chunk);
+        if let Some((_, z, sp)) = self.refs.borrow().entries.iter().find(|e| e.0 == key) {
+            return Ok((z.clone(), *sp));
+        }
+        let _ng = ctx.no_grad();
+        let frames = self.reference_frames(ctx, traj)?;
+        let z_ref = self.encode(ctx, s, &frames)?;
+        let spread = match self.cfg.spread {
+            Some(v) => v,
+            None => latent_std(ctx, &z_ref)?,
+        };
+        let mut cache = self.refs.borrow_mut();
+        let bytes = 4 * z_ref.numel() as u64;
+        if cache.bytes + bytes <= REF_CACHE_BYTES {
+            cache.bytes += bytes;
+            cache.entries.push((key, z_ref.clone(), spread));
+        }
+        Ok((z_ref, spread))
     }
 
     /// The reference's render of the trajectory as [F, 3, H, W] in [0, 1].
@@ -254,13 +293,7 @@ impl VideoPrior for OraclePrior {
         let Some(traj) = traj else {
             bail!("the oracle prior needs the step's trajectory cameras");
         };
-        let _ng = ctx.no_grad();
-        let frames = self.reference_frames(ctx, traj)?;
-        let z_ref = self.encode(ctx, s, &frames)?;
-        let spread = match self.cfg.spread {
-            Some(v) => v,
-            None => latent_std(ctx, &z_ref)?,
-        };
+        let (z_ref, spread) = self.reference(ctx, s, traj)?;
         let z_ref = if self.cfg.noise > 0.0 {
             let mut rng = Rng::new(traj.seed ^ 0x6f72_6163_6c65);
             let n: Vec<f32> = (0..z_ref.numel()).map(|_| rng.normal()).collect();
