@@ -14,7 +14,9 @@ use super::log::LogRecord;
 use super::objective::{Objective, StepCtx, StepInfo};
 use crate::gpu::Gpu;
 use crate::nn::{Ctx, Tensor};
-use crate::prior::backend::{Backend, GsdNets, DINO_DEFAULT, DPT_DEFAULT, SVD_DEFAULT};
+use crate::prior::backend::{
+    Backend, BackendKind, GsdNets, DINO_DEFAULT, DPT_DEFAULT, SVD_DEFAULT,
+};
 use crate::prior::gsd_render::{
     prior_size_in, trajectory_cameras, GsdRender, PriorMono, TrajectoryDepthConfig,
     TrajectoryDepthLoss, TrajectoryRender,
@@ -26,7 +28,7 @@ use crate::prior::video::Trajectory;
 use crate::render::raster::GpuGrads;
 use crate::rng::Rng;
 use crate::scene::Scene;
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -41,12 +43,14 @@ pub struct GsdConfig {
     pub enabled: bool,
     /// First step with GSD: 3000 (paper §4.1, of 10k steps for LLFF/DTU, 30k Mip-NeRF360).
     pub from_step: u32,
-    /// Steps between GSD steps: 1 (every step, as the paper's loss is per step).
+    /// Steps between GSD steps: 1 (every step, as the paper's loss is per step). Larger
+    /// saves time but, with a GSD gradient more than √every × the rest of the loss's, slows
+    /// all training ([`intermittent_prior_dominates`]; the run warns once).
     pub every: u32,
     /// "real" (the checkpoints below, from folders or the Hugging Face cache), "tiny"
     /// (seeded tiny random networks in memory, for tests and CI) or "oracle" (the oracle
     /// video prior of `oracle.reference` with the tiny DINO and DPT).
-    pub backend: String,
+    pub backend: BackendKind,
     /// The SVD pipeline folder or Hub id.
     pub svd: String,
     /// The DINO of the semantic guidance (Eq. 10–11).
@@ -82,7 +86,7 @@ impl Default for GsdConfig {
             enabled: false,
             from_step: 3000,
             every: 1,
-            backend: "real".into(),
+            backend: BackendKind::Real,
             svd: SVD_DEFAULT.into(),
             dino: DINO_DEFAULT.into(),
             dpt: DPT_DEFAULT.into(),
@@ -101,18 +105,17 @@ impl Default for GsdConfig {
 impl GsdConfig {
     /// Where the networks come from (the tiny backend is seeded by the run's seed).
     pub fn backend(&self, seed: u64) -> Result<Backend> {
-        Ok(match self.backend.as_str() {
-            "tiny" => Backend::Tiny { seed },
-            "oracle" => Backend::Oracle {
+        Ok(match self.backend {
+            BackendKind::Tiny => Backend::Tiny { seed },
+            BackendKind::Oracle => Backend::Oracle {
                 seed,
                 oracle: self.oracle.clone(),
             },
-            "real" => Backend::Real {
+            BackendKind::Real => Backend::Real {
                 svd: self.svd.clone(),
                 dino: self.dino.clone(),
                 dpt: self.dpt.clone(),
             },
-            other => bail!("gsd.backend {other:?}: expected \"real\", \"tiny\" or \"oracle\""),
         })
     }
 
@@ -260,6 +263,8 @@ pub struct Gsd {
     traj: Option<TrajectoryRender>,
     /// What the last GSD step left for the log (read back only at measured steps).
     last: Option<Last>,
+    /// The intermittent-prior warning was given (once per run).
+    warned: std::cell::Cell<bool>,
     preview_dir: Option<PathBuf>,
 }
 
@@ -304,8 +309,24 @@ impl Gsd {
             t: 0,
             traj: None,
             last: None,
+            warned: Default::default(),
             preview_dir: None,
         })
+    }
+
+    fn warn_if_intermittent_dominates(&self, gsd: f32, rest: f32) {
+        let (every, ratio) = (self.cfg.every, gsd / rest.max(1e-30));
+        if !self.warned.get() && intermittent_prior_dominates(ratio, every) {
+            self.warned.set(true);
+            eprintln!(
+                "warning: the GSD gradient on the means is {ratio:.1}× the rest of the loss's \
+                 and GSD acts every {every} steps: Adam's second moments follow the larger one, \
+                 so the steps between GSD steps shrink about {:.1}×; lower \
+                 gsd.update.weight (below {:.1e}) or set gsd.every=1",
+                (1.0 + ratio * ratio / every as f32).sqrt(),
+                self.cfg.update.weight * (every as f64).sqrt() / ratio as f64
+            );
+        }
     }
 
     /// Previews go to `dir/gsd_preview`.
@@ -403,6 +424,17 @@ impl Gsd {
 }
 
 /// Frame `f` of two [F,3,H,W] stacks side by side as one RGBA image 2W×H.
+/// Whether a prior that acts every `every` steps with gradients `ratio`× the rest of the
+/// loss's would set Adam's step size. Adam's second moment averages the squared gradient over
+/// steps, so one step in `every` with `ratio`× the gradient makes it ≈ 1 + ratio²/every times
+/// the photometric one's, and every other step shrinks by its square root. Measured on the
+/// synthetic scene (2 views, random init, 300 steps, a prior whose target is the train views
+/// themselves): λ 1e-2 every step fits the train views to 22.7 dB (22.4 without the prior),
+/// every 10 steps to 17.5 dB.
+pub fn intermittent_prior_dominates(ratio: f32, every: u32) -> bool {
+    every > 1 && ratio * ratio > every as f32
+}
+
 fn side_by_side(a: &[f32], b: &[f32], f: usize, w: usize, h: usize) -> Vec<f32> {
     let plane = w * h;
     let mut out = Vec::with_capacity(8 * plane);
@@ -542,6 +574,7 @@ impl Objective for Gsd {
             GradSnapshot::norms(gpu, &g.means_before, &g.means_after, g.means_len);
         let (grad_sh_gsd, grad_sh_rest) =
             GradSnapshot::norms(gpu, &g.sh_before, &g.sh_after, g.sh_len);
+        self.warn_if_intermittent_dominates(grad_means_gsd, grad_means_rest);
         r.gsd = Some(GsdLog {
             pair: [l.pair.0, l.pair.1],
             t: t.t,
