@@ -26,9 +26,9 @@ use gsd::prior::gsd_render::{
     prior_size_in, trajectory_cameras, GsdRender, PriorMono, TrajectoryDepthConfig,
 };
 use gsd::prior::gsd_step::{self, GsdSettings, Semantic, StepInputs};
+use gsd::render::demo::random_scene;
 use gsd::render::raster::{GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
-use gsd::splat::demo::random_scene;
 use gsd::train::gsd::GsdConfig;
 use std::sync::Arc;
 use std::time::Instant;

@@ -2,9 +2,9 @@
 //! scenes (degree-3 SH), median of ≥10 runs after warm-up, plus a per-pass breakdown.
 
 use gsd::gpu::Gpu;
+use gsd::render::demo::random_scene;
 use gsd::render::raster::{new_stats, GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
-use gsd::splat::demo::random_scene;
 use std::time::Instant;
 
 /// CPU time of this process (all threads, lavapipe's workers included) in ms: less sensitive

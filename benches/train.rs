@@ -12,8 +12,8 @@
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::RunInfo;
 use gsd::train::config::TrainConfig;
-use gsd::train::run;
 use gsd::train::trainer::Trainer;
+use gsd::train::{folder, run};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -69,8 +69,8 @@ fn bench_checkpoint(gpu: &Gpu, ckpt: &std::path::Path, set: &str, steps: u32) {
     for kv in set.split(',').filter(|s| !s.is_empty()) {
         c.config.set(kv).expect("GSD_BENCH_SET entry");
     }
-    let scene = run::load_scene(gpu, &c.run, &c.config).expect("scene loads");
-    let split = run::split(&scene, &c.run).expect("split");
+    let scene = folder::load_scene(gpu, &c.run, &c.config).expect("scene loads");
+    let split = folder::split(&scene, &c.run).expect("split");
     let mut t = Trainer::from_checkpoint(gpu, scene, split, &c).expect("trainer");
     let run_dir = ckpt.parent().expect("checkpoint inside a run directory");
     run::attach_mono_depth(&mut t, run_dir, true).expect("monocular depth maps");
@@ -116,8 +116,8 @@ fn main() {
         scene: scene_arg,
         views: "3".into(),
     };
-    let scene = run::load_scene(&gpu, &run, &cfg).expect("scene loads");
-    let split = run::split(&scene, &run).expect("split");
+    let scene = folder::load_scene(&gpu, &run, &cfg).expect("scene loads");
+    let split = folder::split(&scene, &run).expect("split");
     let mut t = Trainer::new(&gpu, scene, split, cfg).expect("trainer");
     let secs = timed_steps(&gpu, &mut t, warmup, steps);
     println!(

@@ -231,7 +231,7 @@ pub struct TrainArgs {
     /// tiny random networks in memory, for tests and CI; no files) or oracle (a video prior
     /// that has seen the scene: --oracle REF; the tiny DINO and DPT).
     #[arg(long, value_enum)]
-    pub backend: Option<GsdBackend>,
+    pub backend: Option<crate::prior::backend::BackendKind>,
     /// The oracle prior's reference scene: `synthetic[:SEED]` (the built-in scene's ground
     /// truth), a trained run folder or an INRIA PLY (implies --backend oracle).
     #[arg(long, value_name = "REF")]
@@ -246,14 +246,6 @@ pub struct TrainArgs {
     /// The DPT of the warped-depth guidance (default Intel/dpt-hybrid-midas).
     #[arg(long, value_name = "DIR|ID")]
     pub dpt: Option<String>,
-}
-
-/// Where the GSD prior's networks come from.
-#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum GsdBackend {
-    Real,
-    Tiny,
-    Oracle,
 }
 
 /// Which prior guides the unseen views.
@@ -409,11 +401,11 @@ pub fn run(cli: Cli) -> Result<()> {
 fn render(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
     let splats = match &a.ply {
         Some(p) => crate::splat::ply::read_ply(p)?,
-        None => crate::splat::demo::demo_scene(),
+        None => crate::render::demo::demo_scene(),
     };
     let cam = match &a.camera {
         Some(p) => Camera::from_json_file(p)?,
-        None => crate::splat::demo::demo_camera(a.width, a.height),
+        None => crate::render::demo::demo_camera(a.width, a.height),
     };
     let gpu = Gpu::new(adapter)?;
     eprintln!("adapter: {} ({})", gpu.info.name, gpu.info.backend);

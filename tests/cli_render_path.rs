@@ -85,8 +85,8 @@ fn render_run_writes_frames_and_an_animation() {
         config: config.clone(),
     };
     checkpoint::save(&checkpoint::checkpoint_path(&dir, 1), &ckpt).unwrap();
-    gsd::train::run::write_json(&dir.join("run.json"), &run).unwrap();
-    gsd::train::run::write_json(&dir.join("config.json"), &config).unwrap();
+    gsd::train::folder::write_json(&dir.join("run.json"), &run).unwrap();
+    gsd::train::folder::write_json(&dir.join("config.json"), &config).unwrap();
     let out = dir.join("frames");
     for path in ["spiral", "trajectory"] {
         let _ = std::fs::remove_dir_all(&out);

@@ -62,7 +62,7 @@ fn upstream(px: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
 
 /// Few, large, well-separated-in-depth Gaussians: every parameter matters.
 fn smooth_scene(seed: u64, n: usize) -> (Splats, Camera) {
-    let (mut s, cam) = gsd::splat::demo::random_scene(seed, n, 48, 40);
+    let (mut s, cam) = gsd::render::demo::random_scene(seed, n, 48, 40);
     let mut rng = gsd::rng::Rng::new(seed + 1);
     for i in 0..n {
         for c in 0..3 {

@@ -4,7 +4,7 @@
 //! factor or refused, and a missing mask named.
 
 use gsd::eval::metrics::{composite_on_white, load_mask};
-use gsd::loss::score::score_masked;
+use gsd::eval::score::score_masked;
 use gsd::loss::ssim_skimage;
 use gsd::render::camera::Camera;
 use gsd::scene::{Subset, View};

@@ -285,7 +285,7 @@ fn gradient_through_the_rasterizer_matches_finite_differences() {
     use gsd::render::reference::{render_params, RefParams};
     use gsd::render::RenderSettings;
     let gpu = gpu();
-    let (mut splats, cam) = gsd::splat::demo::random_scene(5, 24, 40, 32);
+    let (mut splats, cam) = gsd::render::demo::random_scene(5, 24, 40, 32);
     for v in splats.log_scales.iter_mut() {
         *v += 1.8;
     }

@@ -27,7 +27,7 @@ const FRAMES: usize = 4;
 /// A scene seen from v_j (the demo camera) with big, half-transparent footprints, so every
 /// parameter matters and pixels see several Gaussians, and a second view v_k beside it.
 fn scene(seed: u64, n: usize) -> (Splats, Camera, Camera) {
-    let (mut s, vj) = gsd::splat::demo::random_scene(seed, n, TRAIN.0, TRAIN.1);
+    let (mut s, vj) = gsd::render::demo::random_scene(seed, n, TRAIN.0, TRAIN.1);
     let mut rng = gsd::rng::Rng::new(seed + 1);
     for i in 0..n {
         for c in 0..3 {

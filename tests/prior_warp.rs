@@ -5,10 +5,10 @@ mod common;
 use common::gpu;
 use gsd::gpu::Gpu;
 use gsd::prior::warp::{align_scale_shift, warp_depth_cpu, DepthWarp};
+use gsd::render::demo::demo_camera;
 use gsd::render::raster::{GpuSplats, Rasterizer};
 use gsd::render::Camera;
 use gsd::rng::Rng;
-use gsd::splat::demo::demo_camera;
 use gsd::splat::Splats;
 
 const SH_C0: f32 = 0.282_094_8;

@@ -190,7 +190,7 @@ fn fd_check(splats: &Splats, cam: &Camera, s: &RenderSettings, tol: f64) {
 
 /// A small well-conditioned scene: every parameter matters, nothing sits on a culling edge.
 fn smooth_scene(seed: u64, n: usize, opacity_hi: f32) -> (Splats, Camera) {
-    let (mut s, cam) = gsd::splat::demo::random_scene(seed, n, 48, 40);
+    let (mut s, cam) = gsd::render::demo::random_scene(seed, n, 48, 40);
     let mut rng = gsd::rng::Rng::new(seed + 1);
     for i in 0..n {
         // bigger footprints than the bench scenes so that pixels see several Gaussians
@@ -271,7 +271,7 @@ fn gradients_match_finite_differences_with_a_screen_filling_splat() {
 #[test]
 fn gradients_are_bit_identical_across_runs_100k() {
     let gpu = gpu();
-    let (splats, cam) = gsd::splat::demo::random_scene(11, 100_000, 504, 378);
+    let (splats, cam) = gsd::render::demo::random_scene(11, 100_000, 504, 378);
     let px = (cam.width * cam.height) as usize;
     let (v_rgb, v_a, v_d) = upstream(px, 3);
     let v_img = pack_img(&v_rgb, &v_a);
@@ -366,7 +366,7 @@ fn chunked_projection_is_identical() {
     // Millions of Gaussians exceed one storage binding (SH at degree 3 is 192 B each) and are
     // projected in chunks bound at offsets; small chunks exercise the same path here.
     let gpu = gpu();
-    let (splats, cam) = gsd::splat::demo::random_scene(8, 3000, 160, 120);
+    let (splats, cam) = gsd::render::demo::random_scene(8, 3000, 160, 120);
     let s = RenderSettings::default();
     let px = (cam.width * cam.height) as usize;
     let (v_rgb, v_a, v_d) = upstream(px, 7);

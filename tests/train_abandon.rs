@@ -5,9 +5,10 @@
 mod common;
 
 use gsd::nn::abandon::{abandon_when, abandoned};
+use gsd::prior::backend::BackendKind;
 use gsd::train::checkpoint::{self, Checkpoint, RunInfo};
 use gsd::train::config::TrainConfig;
-use gsd::train::run;
+use gsd::train::folder;
 use gsd::train::trainer::Trainer;
 use std::cell::Cell;
 use std::path::{Path, PathBuf};
@@ -33,7 +34,7 @@ fn settings(long_side: u32) -> Vec<String> {
 
 fn config(long_side: u32) -> TrainConfig {
     let mut c = TrainConfig::preset("synthetic_gsd").unwrap();
-    c.gsd.backend = "tiny".into();
+    c.gsd.backend = BackendKind::Tiny;
     for s in settings(long_side) {
         c.set(&s).unwrap();
     }
@@ -76,8 +77,8 @@ fn an_abandoned_step_leaves_the_state_untouched() {
     let cfg = config(16);
     let info = run_info();
     let trainer = || {
-        let scene = run::load_scene(&gpu, &info, &cfg).unwrap();
-        let split = run::split(&scene, &info).unwrap();
+        let scene = folder::load_scene(&gpu, &info, &cfg).unwrap();
+        let split = folder::split(&scene, &info).unwrap();
         Trainer::new(&gpu, scene, split, cfg.clone()).unwrap()
     };
     let mut straight = trainer();

@@ -4,6 +4,7 @@ mod common;
 
 use clap::Parser;
 use gsd::loss::depth::{DepthSpace, MonoDepth};
+use gsd::prior::backend::BackendKind;
 use gsd::splat::Splats;
 use gsd::train::adam::AdamState;
 use gsd::train::checkpoint::{self, Checkpoint, RunInfo};
@@ -200,10 +201,10 @@ fn prior_none_selects_the_fewshot_presets() {
         "tiny",
     ]);
     let c = gsd::cli::commands_train_config(&a).unwrap();
-    assert!(c.gsd.enabled && c.gsd.backend == "tiny");
+    assert!(c.gsd.enabled && c.gsd.backend == BackendKind::Tiny);
     let a = train_args(&["--config", "llff", "--prior", "gsd", "--svd", "/x/svd"]);
     let c = gsd::cli::commands_train_config(&a).unwrap();
-    assert!(c.gsd.enabled && c.gsd.svd == "/x/svd" && c.gsd.backend == "real");
+    assert!(c.gsd.enabled && c.gsd.svd == "/x/svd" && c.gsd.backend == BackendKind::Real);
     let base = TrainConfig::preset("llff_fewshot").unwrap();
     let gsd = TrainConfig::preset("llff_gsd").unwrap();
     assert_eq!((gsd.gsd.from_step, gsd.iters), (3000, 10_000));
@@ -288,6 +289,31 @@ fn set_overrides_single_values() {
     let e = format!("{:#}", c.set("iters=many").unwrap_err());
     assert!(e.contains("iters"), "{e}");
     assert!(c.set("no_equals_sign").is_err());
+}
+
+#[test]
+fn choices_are_named_and_misspellings_list_the_valid_ones() {
+    let mut c = TrainConfig::default();
+    c.set("init=sfm-train").unwrap();
+    c.set("gsd.backend=oracle").unwrap();
+    assert_eq!(c.init, gsd::scene::Init::SfmTrain);
+    assert_eq!(c.gsd.backend, BackendKind::Oracle);
+    // the file spells them as the flags do
+    let v = serde_json::to_value(&c).unwrap();
+    assert_eq!(
+        (v["init"].as_str(), v["gsd"]["backend"].as_str()),
+        (Some("sfm-train"), Some("oracle"))
+    );
+    for (set, valid) in [
+        ("init=sfm", "`auto`, `sfm-train`, `sfm-all`, `random`"),
+        ("gsd.backend=svd", "`real`, `tiny`, `oracle`"),
+    ] {
+        let e = format!("{:#}", c.set(set).unwrap_err());
+        assert!(
+            e.contains(set.split('=').next().unwrap()) && e.contains(valid),
+            "{e}"
+        );
+    }
 }
 
 #[test]

@@ -4,6 +4,7 @@
 
 mod common;
 
+use gsd::prior::backend::BackendKind;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
 use gsd::train::log::read_log;
@@ -82,14 +83,14 @@ fn tiny_backend_trains_end_to_end_and_logs_the_gsd_terms() {
         assert!(w.max(h) == 16 && w % 4 == 0 && h % 4 == 0, "{w}x{h}");
     }
     let cfg = TrainConfig::from_file(&out.join("config.json")).unwrap();
-    assert!(cfg.gsd.enabled && cfg.gsd.backend == "tiny" && cfg.gsd.from_step == 20);
+    assert!(cfg.gsd.enabled && cfg.gsd.backend == BackendKind::Tiny && cfg.gsd.from_step == 20);
 }
 
 fn config(set: &[&str]) -> TrainConfig {
     let mut c = TrainConfig::preset("synthetic_gsd").unwrap();
     c.iters = 30;
     c.log_every = 5;
-    c.gsd.backend = "tiny".into();
+    c.gsd.backend = BackendKind::Tiny;
     c.gsd.from_step = 10;
     c.gsd.every = 5;
     c.gsd.preview_every = 0;

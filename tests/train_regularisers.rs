@@ -13,6 +13,7 @@ use gsd::scene::npy::{read_npy, save_npy_f32, write_npy_f64};
 use gsd::scene::synthetic;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::{DropSchedule, TrainConfig};
+use gsd::train::folder;
 use gsd::train::log::LogRecord;
 use gsd::train::regularise::opacity_decay_f64;
 use gsd::train::run::{self, TrainOptions};
@@ -57,8 +58,8 @@ fn config(iters: u32) -> TrainConfig {
 
 /// A trainer on the synthetic scene with the given config, maps from `maps` when given.
 fn trainer<'g>(gpu: &'g Gpu, cfg: TrainConfig, maps: Option<&Path>) -> Trainer<'g> {
-    let scene = run::load_scene(gpu, &run_info(), &cfg).unwrap();
-    let split = run::split(&scene, &run_info()).unwrap();
+    let scene = folder::load_scene(gpu, &run_info(), &cfg).unwrap();
+    let split = folder::split(&scene, &run_info()).unwrap();
     let mono = maps.map(|dir| {
         let run = tmp("trainer_cache");
         let m = mono_depth::load(
@@ -321,8 +322,8 @@ type BadCase<'a> = (&'a str, Option<(String, Vec<u8>)>, &'a str, String);
 fn bad_mono_depth_inputs_name_the_file() {
     let gpu = gpu();
     let cfg = config(10);
-    let scene = run::load_scene(&gpu, &run_info(), &cfg).unwrap();
-    let split = run::split(&scene, &run_info()).unwrap();
+    let scene = folder::load_scene(&gpu, &run_info(), &cfg).unwrap();
+    let split = folder::split(&scene, &run_info()).unwrap();
     let stems: Vec<String> = split
         .train
         .iter()
@@ -418,8 +419,8 @@ fn bad_mono_depth_inputs_name_the_file() {
 fn mono_depth_formats_resize_and_cache() {
     let gpu = gpu();
     let cfg = config(10);
-    let scene = run::load_scene(&gpu, &run_info(), &cfg).unwrap();
-    let split = run::split(&scene, &run_info()).unwrap();
+    let scene = folder::load_scene(&gpu, &run_info(), &cfg).unwrap();
+    let split = folder::split(&scene, &run_info()).unwrap();
     let stems: Vec<String> = split
         .train
         .iter()

@@ -5,6 +5,7 @@ mod common;
 
 use gsd::train::checkpoint::RunInfo;
 use gsd::train::config::TrainConfig;
+use gsd::train::folder;
 use gsd::train::run::{self, TrainOptions, TrainReport};
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -84,7 +85,7 @@ fn export_round_trips_through_ply() {
     ])
     .unwrap();
     gsd::cli::run(cli).unwrap();
-    let (ckpt, _) = run::read_run_splats(dir).unwrap();
+    let (ckpt, _) = folder::read_run_splats(dir).unwrap();
     let back = gsd::splat::ply::read_ply(&ply).unwrap();
     assert_eq!(
         back, ckpt.splats,

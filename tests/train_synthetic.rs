@@ -57,7 +57,7 @@ fn ground_truth_depth_is_within_bounds() {
 fn extent_scale_multiplies_the_camera_extent() {
     use gsd::train::checkpoint::RunInfo;
     use gsd::train::config::TrainConfig;
-    use gsd::train::run;
+    use gsd::train::folder;
     use gsd::train::trainer::Trainer;
     let gpu = common::gpu();
     let run = RunInfo {
@@ -67,8 +67,8 @@ fn extent_scale_multiplies_the_camera_extent() {
     let extent = |scale: f32| {
         let mut cfg = TrainConfig::preset("synthetic").unwrap();
         cfg.extent_scale = scale;
-        let scene = run::load_scene(&gpu, &run, &cfg).unwrap();
-        let split = run::split(&scene, &run).unwrap();
+        let scene = folder::load_scene(&gpu, &run, &cfg).unwrap();
+        let split = folder::split(&scene, &run).unwrap();
         let cams = scene::camera_extent(&scene, &split.train);
         (Trainer::new(&gpu, scene, split, cfg).unwrap().extent, cams)
     };

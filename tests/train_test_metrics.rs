@@ -7,6 +7,7 @@ mod common;
 use gsd::gpu::Gpu;
 use gsd::train::checkpoint::{self, RunInfo};
 use gsd::train::config::TrainConfig;
+use gsd::train::folder;
 use gsd::train::run::{self, TrainOptions};
 use std::path::{Path, PathBuf};
 
@@ -107,8 +108,8 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
         scene: "synthetic".into(),
         views: "3".into(),
     };
-    let scene = run::load_scene(&gpu, &run, &TrainConfig::preset("synthetic").unwrap());
-    let split = run::split(&scene.unwrap(), &run).unwrap();
+    let scene = folder::load_scene(&gpu, &run, &TrainConfig::preset("synthetic").unwrap());
+    let split = folder::split(&scene.unwrap(), &run).unwrap();
     let mt = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(None, true)).unwrap();
     assert!(mt.train_views && !m.train_views);
     let seen: Vec<usize> = mt.images.iter().map(|im| im.view).collect();

@@ -1,14 +1,16 @@
 //! The `train`, `export`, `eval`, `info --scene` and `render --run` commands.
 
-use super::{EvalArgs, ExportArgs, GsdBackend, InfoArgs, Prior, RenderArgs, TrainArgs};
+use super::{EvalArgs, ExportArgs, InfoArgs, Prior, RenderArgs, TrainArgs};
 use crate::eval;
 use crate::gpu::Gpu;
+use crate::prior::backend::BackendKind;
 use crate::render::path;
 use crate::render::raster::{GpuSplats, Rasterizer};
 use crate::render::{Camera, RenderSettings};
 use crate::scene::{self, SceneFormat};
 use crate::train::checkpoint::RunInfo;
 use crate::train::config::{TrainConfig, PRESETS};
+use crate::train::folder;
 use crate::train::run::{self, TrainOptions};
 use crate::train::signals;
 use anyhow::{bail, Context, Result};
@@ -64,14 +66,10 @@ pub fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
         cfg.gsd.enabled = true;
     }
     if let Some(b) = a.backend {
-        cfg.gsd.backend = match b {
-            GsdBackend::Real => "real".into(),
-            GsdBackend::Tiny => "tiny".into(),
-            GsdBackend::Oracle => "oracle".into(),
-        };
+        cfg.gsd.backend = b;
     }
     if let Some(r) = &a.oracle {
-        cfg.gsd.backend = "oracle".into();
+        cfg.gsd.backend = BackendKind::Oracle;
         cfg.gsd.oracle.reference = r.clone();
     }
     for (slot, v) in [
@@ -189,7 +187,7 @@ pub fn train(adapter: Option<&str>, a: &TrainArgs) -> Result<()> {
 }
 
 pub fn export(a: &ExportArgs) -> Result<()> {
-    let (ckpt, path) = run::read_run_splats(&a.run)?;
+    let (ckpt, path) = folder::read_run_splats(&a.run)?;
     crate::splat::ply::write_ply(&a.ply, &ckpt.splats)?;
     println!(
         "exported {} Gaussians (step {}, {}) to {}",
@@ -304,7 +302,7 @@ fn eval_table(adapter: Option<&str>, a: &EvalArgs, jobs: &Path) -> Result<()> {
             jobs,
             tables: &tables,
         };
-        run::write_json(p, &doc)?;
+        folder::write_json(p, &doc)?;
     }
     Ok(())
 }
@@ -323,7 +321,7 @@ pub fn info_scene(_adapter: Option<&str>, scene_name: &str, a: &InfoArgs) -> Res
     };
     let scene = scene::load_scene(scene_name, &opts)?;
     let split = scene::make_split(&scene, views)?;
-    let points = run::initial_points(&scene, &split, &cfg)?;
+    let points = scene::points_for_init(&scene, &split, cfg.init, cfg.random_points, cfg.seed)?;
     print!("{}", scene::describe(&scene, &split, &points));
     println!(
         "config: {preset} (init {}, resolution {}, background {:?})",
@@ -338,11 +336,11 @@ pub fn info_scene(_adapter: Option<&str>, scene_name: &str, a: &InfoArgs) -> Res
 /// `gsd render --run DIR --path spiral|trajectory`: PNG frames and an animation.
 pub fn render_path(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
     let dir = a.run.as_ref().expect("caller checks --run");
-    let (run, cfg) = run::read_run(dir)?;
-    let (ckpt, _) = run::read_run_splats(dir)?;
+    let (run, cfg) = folder::read_run(dir)?;
+    let (ckpt, _) = folder::read_run_splats(dir)?;
     let gpu = Gpu::new(adapter)?;
-    let scene = run::load_scene(&gpu, &run, &cfg)?;
-    let split = run::split(&scene, &run)?;
+    let scene = folder::load_scene(&gpu, &run, &cfg)?;
+    let split = folder::split(&scene, &run)?;
     let cams: Vec<Camera> = scene.views.iter().map(|v| v.camera).collect();
     let frames = match a.path.as_str() {
         "spiral" => {
@@ -388,10 +386,10 @@ pub fn render_path(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
 /// float32 H×W, 0 where alpha < 0.5: the format `gsd train --mono-depth` reads).
 pub fn render_views(adapter: Option<&str>, a: &RenderArgs) -> Result<()> {
     let dir = a.run.as_ref().expect("caller checks --run");
-    let (run, cfg) = run::read_run(dir)?;
-    let (ckpt, _) = run::read_run_splats(dir)?;
+    let (run, cfg) = folder::read_run(dir)?;
+    let (ckpt, _) = folder::read_run_splats(dir)?;
     let gpu = Gpu::new(adapter)?;
-    let scene = run::load_scene(&gpu, &run, &cfg)?;
+    let scene = folder::load_scene(&gpu, &run, &cfg)?;
     let out = a.out.clone().unwrap_or_else(|| dir.join("path_views"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let settings = run_settings(a, &cfg, &ckpt);

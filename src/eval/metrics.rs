@@ -2,14 +2,14 @@
 //! prediction and ground truth PNGs side by side, and writes `metrics.json`.
 
 use super::lpips::LpipsScorer;
+pub use crate::eval::score::{composite_on_white, Score};
+use crate::eval::score::{render_test_view, score_masked};
 use crate::gpu::Gpu;
-pub use crate::loss::score::{composite_on_white, Score};
-use crate::loss::score::{render_test_view, score_masked};
 use crate::loss::{psnr, ssim_skimage};
 use crate::render::raster::{GpuSplats, Rasterizer};
 use crate::render::RenderSettings;
 use crate::scene::{SceneFormat, View};
-use crate::train::run::{load_scene, read_run, read_run_splats, split, write_json};
+use crate::train::folder::{load_scene, read_run, read_run_splats, split, write_json};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

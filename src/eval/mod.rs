@@ -4,6 +4,7 @@
 pub mod job_table;
 pub mod lpips;
 pub mod metrics;
+pub mod score;
 pub mod table;
 
 pub use lpips::LpipsScorer;

@@ -1,9 +1,9 @@
 //! Scores of renders against ground truth, the definitions `gsd eval` reports (PSNR, SSIM as
-//! scikit-image computes it, DTU's masked variants), here below both the trainer (test views
-//! during training) and `gsd eval`, so neither depends on the other.
+//! scikit-image computes it, DTU's masked variants). The trainer scores its test views with
+//! them during training; this file depends on nothing else in `eval` nor on `train`.
 
-use super::{psnr, ssim_skimage};
 use crate::gpu::Gpu;
+use crate::loss::{psnr, ssim_skimage};
 use crate::render::raster::{GpuSplats, Rasterizer};
 use crate::render::RenderSettings;
 use crate::scene::{Scene, SceneFormat, View};

@@ -15,7 +15,6 @@
 
 pub mod binocular;
 pub mod depth;
-pub mod score;
 pub mod ssim;
 
 pub use ssim::{psnr, ssim_3dgs, ssim_skimage};

@@ -53,6 +53,29 @@ pub enum Backend {
     },
 }
 
+/// Which networks the GSD prior uses (`gsd.backend`, `--backend`): real (the checkpoints of
+/// `gsd.svd`/`dino`/`dpt`), tiny (seeded tiny random networks in memory, for tests and CI; no
+/// files) or oracle (a video prior that has seen the scene, `gsd.oracle`; the tiny DINO and
+/// DPT).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendKind {
+    #[default]
+    Real,
+    Tiny,
+    Oracle,
+}
+
 /// Per-channel normalisation of pictures in [0, 1]: (x − mean)/std.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImageNorm {

@@ -28,7 +28,8 @@ use crate::loss::depth::{
 };
 use crate::nn::{Ctx, Tensor};
 use crate::prior::mono_depth::resize_bilinear;
-use crate::render::raster::{new_stats, Frame, GpuGrads, GpuSplats, Rasterizer};
+use crate::render::grads::ScratchGrads;
+use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::{Camera, RenderSettings};
 use anyhow::{ensure, Context, Result};
 use std::sync::Mutex;
@@ -219,15 +220,6 @@ impl TrajectoryDepthLoss {
     }
 }
 
-/// Per-Gaussian-count scratch gradients of one frame's backward, and the statistics buffer
-/// that keeps trajectory frames out of the densification statistics.
-struct Scratch {
-    grads: GpuGrads,
-    stats: Buffer,
-    n: u32,
-    coeffs: u32,
-}
-
 /// The kernels and helpers of the render half (rasterizer-independent).
 pub struct GsdRender {
     warp: DepthWarp,
@@ -236,7 +228,7 @@ pub struct GsdRender {
     align_apply: wgpu::ComputePipeline,
     to_planar: wgpu::ComputePipeline,
     add_planar: wgpu::ComputePipeline,
-    scratch: Mutex<Option<Scratch>>,
+    scratch: Mutex<Option<ScratchGrads>>,
 }
 
 #[repr(C)]
@@ -508,7 +500,7 @@ impl GsdRender {
         let grad_frames = grad_frames.map(|g| ctx.f32_of(g)).transpose()?;
         ctx.flush();
         let mut slot = self.scratch.lock().expect("scratch lock");
-        let scratch = scratch_for(&mut slot, gpu, splats);
+        let scratch = ScratchGrads::for_splats(&mut slot, gpu, splats);
         let px = (h * w) as u64;
         for (i, frame) in r.frames.iter().enumerate() {
             let v_img = gpu.buffer("gsd_v_img", 16 * px);
@@ -528,16 +520,7 @@ impl GsdRender {
                 self.add_frame_gradient(gpu, &mut enc, g, i, &v_img, px)?;
             }
             gpu.queue.submit(Some(enc.finish()));
-            rast.backward(
-                gpu,
-                splats,
-                frame,
-                &v_img,
-                v_depth,
-                &scratch.grads,
-                &scratch.stats,
-            );
-            into.add_from(gpu, &scratch.grads, splats);
+            scratch.backward_into(gpu, rast, splats, frame, &v_img, v_depth, into);
         }
         Ok(())
     }
@@ -576,20 +559,4 @@ impl GsdRender {
         );
         Ok(())
     }
-}
-
-/// The scratch buffers in `slot`, made anew when the model's size changed (densification).
-fn scratch_for<'a>(slot: &'a mut Option<Scratch>, gpu: &Gpu, splats: &GpuSplats) -> &'a Scratch {
-    if slot
-        .as_ref()
-        .is_none_or(|s| s.n != splats.n || s.coeffs != splats.coeffs())
-    {
-        *slot = Some(Scratch {
-            grads: GpuGrads::new(gpu, splats),
-            stats: new_stats(gpu, splats.n),
-            n: splats.n,
-            coeffs: splats.coeffs(),
-        });
-    }
-    slot.as_ref().expect("just made")
 }

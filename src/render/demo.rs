@@ -1,9 +1,9 @@
 //! Built-in scenes that need no files: a small demo for `gsd render` and random forward-facing
 //! scenes for benchmarks and determinism tests.
 
-use super::{sh_coeffs, Splats};
-use crate::render::Camera;
+use super::Camera;
 use crate::rng::Rng;
+use crate::splat::{sh_coeffs, Splats};
 
 const SH_C0: f32 = 0.282_094_8;
 

@@ -1,7 +1,7 @@
 //! Summing per-Gaussian gradient buffers on the device (shaders/render/grads.wgsl): the GSD
 //! prior's per-frame gradients and the trainer's per-objective ones both add into the step's.
 
-use super::raster::{GpuGrads, GpuSplats};
+use super::raster::{new_stats, Frame, GpuGrads, GpuSplats, Rasterizer};
 use crate::gpu::{dispatch, Gpu};
 use wgpu::{BindingResource, Buffer};
 
@@ -78,5 +78,55 @@ impl GpuGrads {
             add_assign_chunked(gpu, &mut enc, d, s, len);
         }
         gpu.queue.submit(Some(enc.finish()));
+    }
+}
+
+/// Parameter gradients of renders beyond the train view (a shifted view, trajectory frames):
+/// each such frame's backward writes these scratch buffers, which are then added into the
+/// step's gradients, and its own statistics buffer keeps the frame out of 3DGS's
+/// densification statistics. Sized for one model; [`ScratchGrads::for_splats`] remakes it
+/// when densification or the SH degree changed the sizes.
+pub struct ScratchGrads {
+    grads: GpuGrads,
+    stats: Buffer,
+    n: u32,
+    coeffs: u32,
+}
+
+impl ScratchGrads {
+    /// The buffers in `slot`, made anew when the model's size changed.
+    pub fn for_splats<'a>(
+        slot: &'a mut Option<ScratchGrads>,
+        gpu: &Gpu,
+        splats: &GpuSplats,
+    ) -> &'a ScratchGrads {
+        if slot
+            .as_ref()
+            .is_none_or(|s| s.n != splats.n || s.coeffs != splats.coeffs())
+        {
+            *slot = Some(ScratchGrads {
+                grads: GpuGrads::new(gpu, splats),
+                stats: new_stats(gpu, splats.n),
+                n: splats.n,
+                coeffs: splats.coeffs(),
+            });
+        }
+        slot.as_ref().expect("just made")
+    }
+
+    /// `into += ∂/∂params` of `frame`'s image and depth gradients `v_img`, `v_depth`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_into(
+        &self,
+        gpu: &Gpu,
+        rast: &Rasterizer,
+        splats: &GpuSplats,
+        frame: &Frame,
+        v_img: &Buffer,
+        v_depth: &Buffer,
+        into: &GpuGrads,
+    ) {
+        rast.backward(gpu, splats, frame, v_img, v_depth, &self.grads, &self.stats);
+        into.add_from(gpu, &self.grads, splats);
     }
 }

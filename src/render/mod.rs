@@ -2,6 +2,7 @@
 
 pub mod animation;
 pub mod camera;
+pub mod demo;
 pub mod grads;
 pub mod image;
 pub mod path;

@@ -27,6 +27,65 @@ pub enum InitPoints {
     Random { count: usize, seed: u64 },
 }
 
+/// The initial points a run asks for (`init` in the training config).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Init {
+    /// The synthetic scene's own points; elsewhere the train-view SfM points when cached,
+    /// else random points (with a note).
+    #[default]
+    Auto,
+    SfmTrain,
+    SfmAll,
+    Random,
+}
+
+impl std::fmt::Display for Init {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str(match self {
+            Init::Auto => "auto",
+            Init::SfmTrain => "sfm-train",
+            Init::SfmAll => "sfm-all",
+            Init::Random => "random",
+        })
+    }
+}
+
+/// The points of `init`, with `random_points` uniform points of `seed` where it asks for
+/// (or falls back to) random ones.
+pub fn points_for_init(
+    scene: &Scene,
+    split: &Split,
+    init: Init,
+    random_points: usize,
+    seed: u64,
+) -> Result<PointCloud> {
+    let random = InitPoints::Random {
+        count: random_points,
+        seed,
+    };
+    let sfm_train = InitPoints::SfmTrain { cache_dir: None };
+    match init {
+        Init::Auto if scene.format == super::SceneFormat::Synthetic => scene
+            .points
+            .clone()
+            .context("the synthetic scene has no points"),
+        Init::Auto => match initial_points(scene, split, &sfm_train) {
+            Ok(p) => Ok(p),
+            Err(e) => {
+                eprintln!(
+                    "note: init auto: {} (falling back to {random_points} random points)",
+                    e.to_string().lines().next().unwrap_or("")
+                );
+                initial_points(scene, split, &random)
+            }
+        },
+        Init::SfmTrain => initial_points(scene, split, &sfm_train),
+        Init::SfmAll => initial_points(scene, split, &InitPoints::SfmAll),
+        Init::Random => initial_points(scene, split, &random),
+    }
+}
+
 /// 3DGS's SH band-0 constant.
 pub const SH_C0: f32 = 0.282_094_8;
 

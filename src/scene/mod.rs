@@ -15,7 +15,7 @@ pub mod npy;
 pub mod split;
 pub mod synthetic;
 
-pub use init::{init_splats, initial_points, InitPoints, PointCloud};
+pub use init::{init_splats, initial_points, points_for_init, Init, InitPoints, PointCloud};
 pub use split::{make_split, Split, ViewCount};
 
 use crate::render::camera::Camera;

@@ -1,6 +1,5 @@
 //! The Gaussian model on the CPU side: parameters in gsplat's conventions.
 
-pub mod demo;
 pub mod ply;
 
 /// Rotation matrix (row-major) of the quaternion (w, x, y, z) after normalisation, in f64

@@ -95,7 +95,7 @@ pub struct TrainConfig {
     pub densify: DensifyConfig,
     /// Initial points: "auto" (the scene's own points for the synthetic scene, else the
     /// train-view SfM points when cached, else random), "sfm-train", "sfm-all", "random".
-    pub init: String,
+    pub init: crate::scene::Init,
     /// Number of points for random initialisation.
     pub random_points: usize,
     /// Steps between JSONL log lines (loss, PSNR, Gaussian count).
@@ -318,7 +318,7 @@ impl Default for TrainConfig {
             extent_scale: 1.0,
             lr: LrConfig::default(),
             densify: DensifyConfig::default(),
-            init: "auto".into(),
+            init: crate::scene::Init::Auto,
             random_points: 10_000,
             log_every: 10,
             progress_every: 100,
@@ -429,12 +429,6 @@ impl TrainConfig {
             bad.push(format!(
                 "lr.means_init = {} and lr.means_final = {}: must be both > 0 or both 0",
                 l.means_init, l.means_final
-            ));
-        }
-        if !["auto", "sfm-train", "sfm-all", "random"].contains(&self.init.as_str()) {
-            bad.push(format!(
-                "init = {:?}: expected auto, sfm-train, sfm-all or random",
-                self.init
             ));
         }
         if bad.is_empty() {

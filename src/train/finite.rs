@@ -2,8 +2,8 @@
 //! every parameter on the GPU (`shaders/train/finite.wgsl`) records the first non-finite
 //! element of each tensor; the trainer reads back those few words and stops the run at the
 //! first step with one, naming the tensor. Nothing of a diverged step reaches a checkpoint.
-//! Cost (benches/train.rs, GSD_BENCH_CKPT, lavapipe, 50K Gaussians): ~130 ms of a ~9.5 s
-//! step, about 1.4%, the readback of its 11 words included.
+//! One pass over buffers the step touches anyway and a readback of a few words, so it stays
+//! on in every run (benches/train.rs with GSD_BENCH_CKPT measures its share of a step).
 
 use crate::gpu::{dispatch, Gpu};
 use crate::render::raster::{GpuGrads, GpuSplats};

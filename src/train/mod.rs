@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod densify;
 pub mod finite;
+pub mod folder;
 pub mod gsd;
 pub mod lock;
 pub mod log;

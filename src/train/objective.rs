@@ -15,7 +15,7 @@
 use super::log::LogRecord;
 use super::regularise::Regularisers;
 use crate::gpu::Gpu;
-use crate::render::raster::{new_stats, Frame, GpuGrads, GpuSplats, Rasterizer};
+use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::{Camera, RenderSettings};
 use crate::rng::Rng;
 use crate::scene::{Scene, Split};
@@ -122,37 +122,6 @@ pub trait Objective {
 
     /// The run folder, for objectives that write files there (previews).
     fn set_run_dir(&mut self, _dir: &std::path::Path) {}
-}
-
-/// Parameter gradients of extra renders (a shifted view, trajectory frames) and a statistics
-/// buffer that keeps them out of 3DGS's densification statistics; sized for `n` Gaussians.
-pub struct ScratchGrads {
-    pub grads: GpuGrads,
-    pub stats: Buffer,
-    n: u32,
-}
-
-impl ScratchGrads {
-    /// The buffers in `slot`, made anew when the Gaussian count changed.
-    pub fn for_splats<'a>(
-        slot: &'a mut Option<ScratchGrads>,
-        gpu: &Gpu,
-        splats: &GpuSplats,
-    ) -> &'a ScratchGrads {
-        if slot.as_ref().is_none_or(|s| s.n != splats.n) {
-            *slot = Some(ScratchGrads {
-                grads: GpuGrads::new(gpu, splats),
-                stats: new_stats(gpu, splats.n),
-                n: splats.n,
-            });
-        }
-        slot.as_ref().expect("just made")
-    }
-
-    /// `dst += self` for every parameter's gradient.
-    pub fn add_into(&self, gpu: &Gpu, dst: &GpuGrads, splats: &GpuSplats) {
-        dst.add_from(gpu, &self.grads, splats);
-    }
 }
 
 /// Per-image-size outputs of an objective, made at first use.

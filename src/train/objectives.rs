@@ -5,13 +5,14 @@
 
 use super::config::{BinocularConfig, DepthConfig};
 use super::log::LogRecord;
-use super::objective::{BySize, ImageGrads, Objective, ScratchGrads, StepCtx, StepInfo};
+use super::objective::{BySize, ImageGrads, Objective, StepCtx, StepInfo};
 use crate::gpu::Gpu;
 use crate::loss::binocular::{
     read_binocular_loss, shifted_camera, BinocularLoss, BinocularOutput, BinocularParams,
 };
 use crate::loss::depth::{read_depth_loss, DepthLoss, DepthLossOutput};
 use crate::loss::{read_loss, LossOutput, LossValue, PhotometricLoss};
+use crate::render::grads::ScratchGrads;
 use crate::render::raster::{Frame, GpuGrads};
 use crate::rng::Rng;
 use anyhow::{ensure, Result};
@@ -240,17 +241,15 @@ impl Objective for Binocular {
         let zero = self
             .zero_depth
             .get_or_make(w, h, || gpu.buffer("zero_v_depth", 4 * px));
-        let sg = ScratchGrads::for_splats(&mut self.scratch, gpu, cx.splats);
-        cx.rast.backward(
+        ScratchGrads::for_splats(&mut self.scratch, gpu, cx.splats).backward_into(
             gpu,
+            cx.rast,
             cx.splats,
             fr,
             &out.grad_img_shifted,
             zero,
-            &sg.grads,
-            &sg.stats,
+            grads,
         );
-        sg.add_into(gpu, grads, cx.splats);
         Ok(())
     }
 

@@ -1,75 +1,20 @@
 //! A run folder: what `gsd train` reads and writes around the [`Trainer`] (the scene, split and
 //! initial points of a run, config.json, run.json, log.jsonl, checkpoints, the monocular depth
 //! copy, plot.svg; the lock the run holds, [`super::lock`]) and the loop that drives the
-//! trainer through the schedule. `gsd eval`, `gsd render` and friends read runs through the
-//! same functions.
+//! trainer through the schedule. Reading a run back is [`super::folder`].
 
-use super::checkpoint::{self, Checkpoint, RunInfo};
+use super::checkpoint::{self, RunInfo};
 use super::config::TrainConfig;
+use super::folder::{load_scene, split, write_json};
 use super::lock::RunLock;
 use super::log::{self, JsonlLog, LogRecord};
 use super::progress::Progress;
 use super::trainer::{every, Trainer};
 use crate::gpu::Gpu;
 use crate::prior::mono_depth::{self, MonoDepthSource};
-use crate::scene::{self, InitPoints, LoadOptions, Scene, Split, ViewCount};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-/// Loads the scene of a run with the config's resolution and background.
-pub fn load_scene(gpu: &Gpu, run: &RunInfo, cfg: &TrainConfig) -> Result<Scene> {
-    if scene::is_synthetic_name(&run.scene) {
-        return scene::synthetic::build(gpu, scene::synthetic_seed(&run.scene)?);
-    }
-    let opts = LoadOptions {
-        resolution: cfg.resolution,
-        background: cfg.background,
-        format: None,
-    };
-    scene::load_scene(&run.scene, &opts)
-}
-
-/// The split of a run (`--views`).
-pub fn split(scene: &Scene, run: &RunInfo) -> Result<Split> {
-    let views: ViewCount = run.views.parse()?;
-    scene::make_split(scene, views)
-}
-
-/// Initial points as `cfg.init` says; "auto" falls back to random points with a note when the
-/// train-view SfM points are not cached.
-pub fn initial_points(
-    scene: &Scene,
-    split: &Split,
-    cfg: &TrainConfig,
-) -> Result<scene::PointCloud> {
-    let random = InitPoints::Random {
-        count: cfg.random_points,
-        seed: cfg.seed,
-    };
-    let sfm_train = InitPoints::SfmTrain { cache_dir: None };
-    match cfg.init.as_str() {
-        "auto" if scene.format == scene::SceneFormat::Synthetic => scene
-            .points
-            .clone()
-            .context("the synthetic scene has no points"),
-        "auto" => match scene::initial_points(scene, split, &sfm_train) {
-            Ok(p) => Ok(p),
-            Err(e) => {
-                eprintln!(
-                    "note: init auto: {} (falling back to {} random points)",
-                    e.to_string().lines().next().unwrap_or(""),
-                    cfg.random_points
-                );
-                scene::initial_points(scene, split, &random)
-            }
-        },
-        "sfm-train" => scene::initial_points(scene, split, &sfm_train),
-        "sfm-all" => scene::initial_points(scene, split, &InitPoints::SfmAll),
-        "random" => scene::initial_points(scene, split, &random),
-        other => bail!("unknown init {other:?}"),
-    }
-}
 
 /// What `gsd train` is asked to do.
 #[derive(Debug, Clone)]
@@ -400,33 +345,4 @@ fn effective_config(cfg: &TrainConfig) -> TrainConfig {
     c.densify.until = Some(cfg.densify_until());
     c.drop.ramp_until = Some(cfg.drop.ramp_until.unwrap_or(cfg.iters));
     c
-}
-
-pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)? + "\n";
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
-}
-
-/// The run folder's run.json and config.json.
-pub fn read_run(dir: &Path) -> Result<(RunInfo, TrainConfig)> {
-    let run_path = dir.join("run.json");
-    let text = std::fs::read_to_string(&run_path).with_context(|| {
-        format!(
-            "{}: not a run folder (no run.json; train one with gsd train --out)",
-            dir.display()
-        )
-    })?;
-    let run: RunInfo =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", run_path.display()))?;
-    let cfg = TrainConfig::from_file(&dir.join("config.json"))?;
-    Ok((run, cfg))
-}
-
-/// The trained Gaussians of a run: its latest checkpoint's parameters.
-pub fn read_run_splats(dir: &Path) -> Result<(Checkpoint, PathBuf)> {
-    let p = checkpoint::latest(dir)?
-        .with_context(|| format!("{}: no ckpt_*.safetensors", dir.display()))?;
-    Ok((checkpoint::load(&p)?, p))
 }

@@ -120,7 +120,8 @@ impl<'g> Trainer<'g> {
     /// A fresh run: initial Gaussians from the config's initial points.
     pub fn new(gpu: &'g Gpu, scene: Scene, split: Split, cfg: TrainConfig) -> Result<Self> {
         cfg.validate()?;
-        let pts = super::run::initial_points(&scene, &split, &cfg)?;
+        let pts =
+            crate::scene::points_for_init(&scene, &split, cfg.init, cfg.random_points, cfg.seed)?;
         anyhow::ensure!(
             !pts.positions.is_empty(),
             "no initial points for scene {}",
@@ -342,7 +343,7 @@ impl<'g> Trainer<'g> {
             background: self.cfg.background,
             ..Default::default()
         };
-        crate::loss::score::test_psnr_ssim(
+        crate::eval::score::test_psnr_ssim(
             self.gpu,
             &self.rast,
             &self.splats,
