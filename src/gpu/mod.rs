@@ -6,6 +6,11 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 use wgpu::util::DeviceExt;
 
+pub mod layout;
+mod specialise;
+
+pub use specialise::specialise;
+
 /// The capabilities of the adapter that matter for our kernels.
 #[derive(Debug, Clone, Default)]
 pub struct GpuInfo {

@@ -20,7 +20,8 @@ pub mod ssim;
 
 pub use ssim::{psnr, ssim_3dgs, ssim_skimage};
 
-use crate::gpu::{dispatch, Gpu};
+use crate::gpu::layout::host_struct;
+use crate::gpu::{dispatch, specialise, Gpu};
 use anyhow::{ensure, Result};
 use std::sync::Mutex;
 use wgpu::Buffer;
@@ -36,16 +37,18 @@ const SHADER: &str = "loss/ssim";
 /// outputs (kept in registers) instead of 11 per output. GPUs keep one output per invocation.
 const CPU_RUN: u32 = 16;
 
-/// The WGSL sources of the loss kernels as compiled, for validation.
-pub fn shader_sources() -> Vec<(&'static str, String)> {
-    vec![
-        (SHADER, specialised(1, 16)),
-        ("loss/ssim_run16", specialised(CPU_RUN, 16)),
-        ("loss/ssim_tile8", specialised(1, 8)),
-        ("loss/ssim_tile8_run8", specialised(8, 8)),
-        depth::shader_source(),
-        binocular::shader_source(),
-    ]
+/// The WGSL sources of the loss kernels as compiled, every SSIM tile and run length
+/// included, for validation.
+pub fn shader_sources() -> Vec<(String, String)> {
+    let mut v: Vec<(String, String)> = [depth::shader_source(), binocular::shader_source()]
+        .into_iter()
+        .map(|(name, src)| (name.to_string(), src))
+        .collect();
+    for tile in [16, 8] {
+        let runs = [1, 2, 4, 8, 16].into_iter().filter(|&run| run <= tile);
+        v.extend(runs.map(|run| ssim_variant(run, tile)));
+    }
+    v
 }
 
 /// Workgroup memory of the SSIM forward (the larger kernel) with `tile`×`tile` tiles: four
@@ -59,41 +62,28 @@ fn workgroup_size(run: u32, tile: u32) -> u32 {
     (tile * (tile / run)).max(32)
 }
 
-/// The SSIM source with `tile`×`tile` output tiles (16 or 8) and `run` outputs per invocation
-/// (a power of two dividing the tile).
-fn specialised(run: u32, tile: u32) -> String {
+/// The cache name and SSIM source with `tile`×`tile` output tiles (16 or 8) and `run`
+/// outputs per invocation (a power of two dividing the tile).
+fn ssim_variant(run: u32, tile: u32) -> (String, String) {
     assert!(
         matches!(tile, 8 | 16) && run.is_power_of_two() && tile.is_multiple_of(run),
         "SSIM run length {run} must be a power of two dividing the tile {tile} (8 or 16)"
     );
     let runs = tile / run;
     let rows = tile + 10;
-    let mut src = SSIM_WGSL.to_string();
-    for (from, to) in [
-        ("const T: u32 = 16u;", format!("const T: u32 = {tile}u;")),
-        ("const S: u32 = 26u;", format!("const S: u32 = {rows}u;")),
-        (
-            "const ROWS_PX: u32 = 416u;",
-            format!("const ROWS_PX: u32 = {}u;", rows * tile),
-        ),
-        ("const L: u32 = 1u;", format!("const L: u32 = {run}u;")),
-        (
-            "const RUNS: u32 = 16u;",
-            format!("const RUNS: u32 = {runs}u;"),
-        ),
-        (
-            "const ACTIVE: u32 = 256u;",
-            format!("const ACTIVE: u32 = {}u;", tile * runs),
-        ),
-        (
-            "const WG: u32 = 256u;",
-            format!("const WG: u32 = {}u;", workgroup_size(run, tile)),
-        ),
-    ] {
-        assert!(src.contains(from), "ssim.wgsl: {from} not found");
-        src = src.replacen(from, &to, 1);
-    }
-    src
+    let src = specialise(
+        SSIM_WGSL,
+        &[
+            ("const T", format!("{tile}u")),
+            ("const S", format!("{rows}u")),
+            ("const ROWS_PX", format!("{}u", rows * tile)),
+            ("const L", format!("{run}u")),
+            ("const RUNS", format!("{runs}u")),
+            ("const ACTIVE", format!("{}u", tile * runs)),
+            ("const WG", format!("{}u", workgroup_size(run, tile))),
+        ],
+    );
+    (format!("{SHADER}_run{run}_tile{tile}"), src)
 }
 
 /// `[H*W*3]` rgb as the `[H*W*4]` layout the loss reads its target in (4th channel 0).
@@ -103,20 +93,24 @@ pub fn rgba_target(rgb: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    dims: [u32; 4],
-    coef: [f32; 4],
-    win: [f32; 12],
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Params {
+        dims: [u32; 4],
+        coef: [f32; 4],
+        win: [f32; 12],
+    }
 }
 
-/// The uniform of the depth and binocular loss kernels: sizes and flags, and four constants.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct DimsCoef {
-    pub dims: [u32; 4],
-    pub coef: [f32; 4],
+host_struct! {
+    /// The uniform of the depth and binocular loss kernels: sizes and flags, and four constants.
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct DimsCoef {
+        pub dims: [u32; 4],
+        pub coef: [f32; 4],
+    }
 }
 
 /// What one loss evaluation leaves on the GPU.
@@ -206,8 +200,7 @@ impl PhotometricLoss {
     /// As [`Self::with_run`] with `tile`×`tile` output tiles (16 or 8; `run` ≤ `tile`).
     pub fn with_tile(gpu: &Gpu, run: u32, tile: u32) -> PhotometricLoss {
         let run = run.min(tile);
-        let src = specialised(run, tile);
-        let name = format!("{SHADER}_run{run}_tile{tile}");
+        let (name, src) = ssim_variant(run, tile);
         PhotometricLoss {
             tile,
             forward: gpu.pipeline(&name, &src, "ssim_forward"),

@@ -1,6 +1,8 @@
 //! WGSL sources of the nn kernels and their specialisation by text (naga's SPIR-V writer
 //! cannot take `override` expressions, so a variant rewrites `const` and `alias` lines).
 
+use crate::gpu::specialise;
+
 pub(crate) const ELEMENTWISE: &str = include_str!("../../shaders/nn/elementwise.wgsl");
 pub(crate) const COPY: &str = include_str!("../../shaders/nn/copy.wgsl");
 pub(crate) const REDUCE: &str = include_str!("../../shaders/nn/reduce.wgsl");
@@ -11,27 +13,10 @@ pub(crate) const ATTENTION_SG: &str = include_str!("../../shaders/nn/attention_s
 pub(crate) const MATMUL: &str = include_str!("../../shaders/nn/matmul.wgsl");
 pub(crate) const MATMUL_ROWS: &str = include_str!("../../shaders/nn/matmul_rows.wgsl");
 
-/// Replaces the value of `const name: T = ...;` (at the start of a line) with `value`.
-/// Panics if the line is missing: the shader and its caller disagree.
-pub(crate) fn set_const(src: &str, name: &str, value: &str) -> String {
-    let key = format!("const {name}:");
-    let start = src
-        .find(&format!("\n{key}"))
-        .map(|i| i + 1)
-        .unwrap_or_else(|| panic!("shader has no line `{key} ...`"));
-    let eq = start + src[start..].find('=').expect("const has a value");
-    let end = start + src[start..].find(';').expect("const line ends with ;");
-    format!("{}= {value}{}", &src[..eq], &src[end..])
-}
-
 /// Makes `alias name = f32;` an alias of f16 and enables the f16 extension.
 pub(crate) fn to_f16(src: &str, alias: &str) -> String {
-    let from = format!("alias {alias} = f32;");
-    assert!(src.contains(&from), "shader has no line `{from}`");
-    format!(
-        "enable f16;\n{}",
-        src.replacen(&from, &format!("alias {alias} = f16;"), 1)
-    )
+    let f16 = specialise(src, &[(&format!("alias {alias}"), "f16".to_string())]);
+    format!("enable f16;\n{f16}")
 }
 
 /// `RUN` of the elementwise and copy kernels on CPU adapters.
@@ -47,7 +32,7 @@ pub(crate) fn run_name(name: &str, run: usize) -> String {
 
 /// `src` with `RUN` = `run`.
 pub(crate) fn run_source(src: &str, run: usize) -> String {
-    set_const(src, "RUN", &format!("{run}u"))
+    specialise(src, &[("const RUN", format!("{run}u"))])
 }
 
 fn with_run(name: &str, src: &str, run: usize) -> (String, String) {
@@ -81,14 +66,4 @@ pub fn shader_sources() -> Vec<(String, String)> {
     v.push(with_run("nn/copy_f16", &to_f16(COPY, "SRC"), CPU_RUN));
     v.extend(super::ops::matmul::variants());
     v
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn set_const_rewrites_one_line() {
-        let src = "// x\nconst A: u32 = 4u;\nconst AB: u32 = 1u;\n";
-        let out = super::set_const(src, "A", "8u");
-        assert_eq!(out, "// x\nconst A: u32 = 8u;\nconst AB: u32 = 1u;\n");
-    }
 }

@@ -22,6 +22,7 @@
 
 use super::trajectory::trajectory;
 use super::warp::{Alignment, DepthWarp, WarpedDepth};
+use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
 use crate::loss::depth::{
     read_depth_loss, DepthLoss, DepthLossConfig, DepthLossOutput, DepthSpace, MonoDepth,
@@ -239,10 +240,12 @@ pub struct GsdRender {
     scratch: Mutex<Option<Scratch>>,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    dims: [u32; 4],
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Params {
+        dims: [u32; 4],
+    }
 }
 
 impl GsdRender {

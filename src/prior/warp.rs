@@ -11,6 +11,7 @@
 //! over valid pixels (as SparseGS does); for an inverse-depth map (DPT) the fit is done in
 //! inverse-depth space, where the network's output is affine, and the result inverted.
 
+use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
 use crate::render::Camera;
 use anyhow::{ensure, Result};
@@ -25,14 +26,16 @@ pub fn shader_source() -> (&'static str, String) {
     (SHADER, WARP_WGSL.to_string())
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    dims: [u32; 4],
-    src_k: [f32; 4],
-    dst_k: [f32; 4],
-    rel: [[f32; 4]; 3],
-    misc: [f32; 4],
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Params {
+        dims: [u32; 4],
+        src_k: [f32; 4],
+        dst_k: [f32; 4],
+        rel: [[f32; 4]; 3],
+        misc: [f32; 4],
+    }
 }
 
 /// A depth map warped into a target view.

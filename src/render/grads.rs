@@ -2,16 +2,21 @@
 //! prior's per-frame gradients and the trainer's per-objective ones both add into the step's.
 
 use super::raster::{GpuGrads, GpuSplats};
+use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
 use wgpu::{BindingResource, Buffer};
 
 const WGSL: &str = include_str!("../../shaders/render/grads.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    _pad: [u32; 3],
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Params {
+        n: u32,
+        _pad0: u32,
+        _pad1: u32,
+        _pad2: u32,
+    }
 }
 
 /// Records `dst[..len] += src[..len]` (f32) in chunks that each fit one storage binding and
@@ -35,7 +40,9 @@ pub fn add_assign_chunked(
             "grads add",
             &Params {
                 n: n as u32,
-                _pad: [0; 3],
+                _pad0: 0,
+                _pad1: 0,
+                _pad2: 0,
             },
         );
         dispatch(

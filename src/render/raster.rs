@@ -8,7 +8,8 @@
 
 use super::sort::{RadixSort, Scan};
 use super::{Camera, RenderSettings, FOV_CLAMP, TILE};
-use crate::gpu::{dispatch, Gpu, GpuInfo};
+use crate::gpu::layout::host_struct;
+use crate::gpu::{dispatch, specialise, Gpu, GpuInfo};
 use crate::splat::Splats;
 use anyhow::{bail, ensure, Result};
 use wgpu::{BindingResource, Buffer};
@@ -76,12 +77,15 @@ fn ppt_misfit(ppt: u32, min: u32, max: u32) -> Option<String> {
     None
 }
 
+/// Every pixels-per-thread of the subgroup kernels.
+const PIXELS_PER_THREAD: [u32; 4] = [1, 2, 4, 8];
+
 /// The pixels-per-thread the subgroup kernels can run on an adapter (of 1, 2, 4, 8).
 pub fn supported_pixels_per_thread(info: &GpuInfo) -> Vec<u32> {
     if !info.subgroups || info.subgroup_min == 0 || info.subgroup_max < info.subgroup_min {
         return Vec::new();
     }
-    [1, 2, 4, 8]
+    PIXELS_PER_THREAD
         .into_iter()
         .filter(|&p| ppt_misfit(p, info.subgroup_min, info.subgroup_max).is_none())
         .collect()
@@ -99,7 +103,7 @@ pub fn raster_kernel(info: &GpuInfo, requested: Option<(u32, &str)>) -> Result<R
     let ok = supported_pixels_per_thread(info);
     if let Some((ppt, what)) = requested {
         ensure!(
-            matches!(ppt, 1 | 2 | 4 | 8),
+            PIXELS_PER_THREAD.contains(&ppt),
             "{what} = {ppt}: pixels per thread must be 1, 2, 4 or 8"
         );
         if ok.contains(&ppt) {
@@ -142,24 +146,36 @@ pub fn raster_kernel(info: &GpuInfo, requested: Option<(u32, &str)>) -> Result<R
     )
 }
 
-/// The WGSL sources of the render kernels as compiled (common prelude + family), for validation.
-pub fn shader_sources() -> Vec<(&'static str, String)> {
-    vec![
-        ("render/project", format!("{COMMON}\n{PROJECT}")),
-        ("render/bin", format!("{COMMON}\n{BIN}")),
-        ("render/rasterize", format!("{COMMON}\n{RASTERIZE}")),
+/// The WGSL sources of the render kernels as compiled (common prelude + family), every
+/// pixels-per-thread of the subgroup kernels included, for validation.
+pub fn shader_sources() -> Vec<(String, String)> {
+    let mut v = vec![
+        ("render/project".to_string(), format!("{COMMON}\n{PROJECT}")),
+        ("render/bin".to_string(), format!("{COMMON}\n{BIN}")),
         (
-            "render/rasterize_subgroup",
-            format!("{COMMON}\n{RASTERIZE}\n{RASTERIZE_SG}"),
+            "render/rasterize".to_string(),
+            format!("{COMMON}\n{RASTERIZE}"),
         ),
-        (
-            "render/rasterize_subgroup_ppt4",
-            format!(
-                "{COMMON}\n{RASTERIZE}\n{}",
-                RASTERIZE_SG.replace("const PPT: u32 = 1u;", "const PPT: u32 = 4u;")
-            ),
-        ),
-    ]
+    ];
+    v.extend(PIXELS_PER_THREAD.map(subgroup_variant));
+    v
+}
+
+/// The cache name and source of the subgroup kernels with `ppt` pixels per thread.
+fn subgroup_variant(ppt: u32) -> (String, String) {
+    // specialised by text: naga 30's SPIR-V writer trips over `override` expressions in
+    // these kernels
+    let sg = specialise(
+        RASTERIZE_SG,
+        &[
+            ("const PPT", format!("{ppt}u")),
+            ("const MAX_PPT", format!("{}u", ppt.max(4))),
+        ],
+    );
+    (
+        format!("render/rasterize_subgroup_ppt{ppt}"),
+        format!("{COMMON}\n{RASTERIZE}\n{sg}"),
+    )
 }
 
 /// Bytes of the per-intersection partial sums written by the backward compositing kernel
@@ -168,18 +184,23 @@ const ISECT_GRAD_BYTES: u64 = 48;
 /// Intersection slots per thread of the per-Gaussian sums (`SEG` in common.wgsl).
 const SEG: u64 = 32;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rot: [[f32; 4]; 3],
-    intr: [f32; 4],
-    cam_center: [f32; 4],
-    background: [f32; 4],
-    clip: [f32; 4],
-    dims: [u32; 4],
-    counts: [u32; 4],
-    flags: [u32; 4],
-    grid16: [u32; 4],
+host_struct! {
+    /// `Params` of common.wgsl.
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Params {
+        rot0: [f32; 4],
+        rot1: [f32; 4],
+        rot2: [f32; 4],
+        intr: [f32; 4],
+        cam_center: [f32; 4],
+        background: [f32; 4],
+        clip: [f32; 4],
+        dims: [u32; 4],
+        counts: [u32; 4],
+        flags: [u32; 4],
+        grid16: [u32; 4],
+    }
 }
 
 /// Gaussian parameters on the GPU (same layout as [`Splats`]).
@@ -444,17 +465,10 @@ impl Rasterizer {
                 .expect("the rasterizer's kernel is checked before its pipelines are built");
             let (raster_name, raster_src, fwd, bwd) = if let RasterKernel::Subgroup { ppt } = kernel
             {
-                // specialised by text: naga 30's SPIR-V writer trips over `override`
-                // expressions in these kernels
-                let sg = RASTERIZE_SG
-                    .replace("const PPT: u32 = 1u;", &format!("const PPT: u32 = {ppt}u;"))
-                    .replace(
-                        "const MAX_PPT: u32 = 4u;",
-                        &format!("const MAX_PPT: u32 = {}u;", ppt.max(4)),
-                    );
+                let (name, src) = subgroup_variant(ppt);
                 (
-                    format!("render/rasterize_subgroup_ppt{ppt}"),
-                    format!("{COMMON}\n{RASTERIZE}\n{sg}"),
+                    name,
+                    src,
                     "rasterize_forward_subgroup",
                     "rasterize_backward_subgroup",
                 )
@@ -550,7 +564,9 @@ impl Rasterizer {
         let tiles_x = cam.width.div_ceil(RTILE);
         let tiles_y = cam.height.div_ceil(RTILE);
         Params {
-            rot: [m[0], m[1], m[2]],
+            rot0: m[0],
+            rot1: m[1],
+            rot2: m[2],
             intr: [cam.fx, cam.fy, cam.cx, cam.cy],
             cam_center: [c[0], c[1], c[2], 0.0],
             background: [s.background[0], s.background[1], s.background[2], 0.0],

@@ -27,6 +27,9 @@ pub fn quat_to_rotmat(q: [f64; 4]) -> [[f64; 3]; 3] {
     ]
 }
 
+/// The highest SH degree that splats may store.
+pub const MAX_SH_DEGREE: u32 = 3;
+
 /// Number of SH coefficients per colour channel for degree `d`.
 pub fn sh_coeffs(degree: u32) -> usize {
     ((degree + 1) * (degree + 1)) as usize
@@ -78,8 +81,8 @@ impl Splats {
             );
         }
         anyhow::ensure!(
-            self.sh_degree <= 3,
-            "splats: SH degree {} > 3",
+            self.sh_degree <= MAX_SH_DEGREE,
+            "splats: SH degree {} > {MAX_SH_DEGREE}",
             self.sh_degree
         );
         Ok(())

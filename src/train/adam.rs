@@ -1,9 +1,10 @@
 //! Adam (as torch.optim.Adam, which 3DGS uses with eps = 1e-15) over the Gaussian parameter
 //! groups, on the GPU, plus 3DGS's exponential learning-rate schedule.
 
-use crate::gpu::{dispatch, Gpu};
+use crate::gpu::layout::host_struct;
+use crate::gpu::{dispatch, specialise, Gpu};
 use crate::render::raster::{GpuGrads, GpuSplats};
-use crate::splat::Splats;
+use crate::splat::{sh_coeffs, Splats, MAX_SH_DEGREE};
 use wgpu::{BindingResource, Buffer};
 
 const ADAM: &str = include_str!("../../shaders/train/adam.wgsl");
@@ -11,6 +12,16 @@ const ADAM: &str = include_str!("../../shaders/train/adam.wgsl");
 /// The WGSL source of the Adam kernel, for validation.
 pub fn shader_source() -> (&'static str, &'static str) {
     ("train/adam", ADAM)
+}
+
+/// Every variant of the Adam kernel that a step can compile, for validation: the plain
+/// groups' and the SH group's at each SH degree.
+pub fn shader_sources() -> Vec<(String, String)> {
+    let sh = (0..=MAX_SH_DEGREE).map(|d| sh_pattern(sh_coeffs(d) as u32));
+    std::iter::once((1, 1))
+        .chain(sh)
+        .map(|(period, dc_len)| variant(period, dc_len))
+        .collect()
 }
 
 /// Learning rate per parameter group (3DGS: the SH DC and the higher-order coefficients are
@@ -96,43 +107,45 @@ pub struct AdamState {
     pub v: Splats,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct AdamParams {
-    step_a: f32,
-    step_b: f32,
-    beta1: f32,
-    beta2: f32,
-    one_minus_beta1: f32,
-    one_minus_beta2: f32,
-    eps: f32,
-    bc2_sqrt: f32,
-    len: u32,
-    first: u32,
-    phase: u32,
-    period: u32,
-    dc_len: u32,
-    _pad: [u32; 3],
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct AdamParams {
+        step_a: f32,
+        step_b: f32,
+        beta1: f32,
+        beta2: f32,
+        one_minus_beta1: f32,
+        one_minus_beta2: f32,
+        eps: f32,
+        bc2_sqrt: f32,
+        len: u32,
+        first: u32,
+        phase: u32,
+        period: u32,
+        dc_len: u32,
+        _pad0: u32,
+        _pad1: u32,
+        _pad2: u32,
+    }
 }
 
-/// The kernel source with the group's DC/rest pattern as constants.
-fn specialised(period: u32, dc_len: u32) -> String {
-    let src = ADAM
-        .replacen(
-            "const PERIOD: u32 = 1u;",
-            &format!("const PERIOD: u32 = {period}u;"),
-            1,
-        )
-        .replacen(
-            "const DC_LEN: u32 = 1u;",
-            &format!("const DC_LEN: u32 = {dc_len}u;"),
-            1,
-        );
-    debug_assert!(
-        period == 1 || src != ADAM,
-        "adam.wgsl: PERIOD/DC_LEN lines not found"
+/// The cache name and source of the kernel with a group's DC/rest pattern as constants.
+fn variant(period: u32, dc_len: u32) -> (String, String) {
+    let src = specialise(
+        ADAM,
+        &[
+            ("const PERIOD", format!("{period}u")),
+            ("const DC_LEN", format!("{dc_len}u")),
+        ],
     );
-    src
+    (format!("train/adam_p{period}_d{dc_len}"), src)
+}
+
+/// The SH group's (period, DC length) with `coeffs` coefficients per channel: the three DC
+/// values of each Gaussian use their own learning rate.
+fn sh_pattern(coeffs: u32) -> (u32, u32) {
+    (3 * coeffs, 3)
 }
 
 /// One parameter group as the kernel sees it.
@@ -187,7 +200,7 @@ impl Adam {
         lr: &LearningRates,
     ) -> Vec<Group<'a>> {
         let n = s.n as u64;
-        let k3 = 3 * s.coeffs();
+        let (k3, dc_len) = sh_pattern(s.coeffs());
         let plain = |param, grad, m, v, len, lr: f32| Group {
             param,
             grad,
@@ -241,7 +254,7 @@ impl Adam {
                 lr_a: lr.sh_dc,
                 lr_b: lr.sh_rest,
                 period: k3,
-                dc_len: 3,
+                dc_len,
             },
         ]
     }
@@ -250,8 +263,7 @@ impl Adam {
     /// multiple of the group's period so the DC/rest pattern stays aligned. Each chunk is one
     /// dispatch of four elements per invocation and, for the last len % 4 elements, one of one.
     fn dispatch_group(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, g: &Group) {
-        let name = format!("train/adam_p{}_d{}", g.period, g.dc_len);
-        let src = specialised(g.period, g.dc_len);
+        let (name, src) = variant(g.period, g.dc_len);
         let vec4 = gpu.pipeline(&name, &src, "adam_step4");
         let tail = gpu.pipeline(&name, &src, "adam_step");
         let t = self.step as f64;
@@ -271,7 +283,9 @@ impl Adam {
             phase: phase as u32,
             period: g.period,
             dc_len: g.dc_len,
-            _pad: [0; 3],
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
         };
         // 64 elements = 256 bytes keeps binding offsets aligned.
         let unit = 64 * g.period as u64;

@@ -8,6 +8,7 @@
 //! Only the new count and three totals are read back.
 
 use super::adam::{Adam, Moments};
+use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
 use crate::render::raster::{new_stats, GpuSplats};
 use anyhow::Result;
@@ -81,29 +82,32 @@ pub struct DensifyReport {
     pub n_after: u32,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Cfg {
-    grad_threshold: f32,
-    dense_limit: f32,
-    min_opacity: f32,
-    max_screen: f32,
-    big_world: f32,
-    log_div: f32,
-    n: u32,
-    samples: u32,
-    seed_lo: u32,
-    seed_hi: u32,
-    use_screen: u32,
-    stride: u32,
-    moment: u32,
-    len: u32,
-    max_logit: f32,
-    in_first: u32,
-    out_first: u32,
-    shift: u32,
-    revised_opacity: u32,
-    _pad: [u32; 2],
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Cfg {
+        grad_threshold: f32,
+        dense_limit: f32,
+        min_opacity: f32,
+        max_screen: f32,
+        big_world: f32,
+        log_div: f32,
+        n: u32,
+        samples: u32,
+        seed_lo: u32,
+        seed_hi: u32,
+        use_screen: u32,
+        stride: u32,
+        moment: u32,
+        len: u32,
+        max_logit: f32,
+        in_first: u32,
+        out_first: u32,
+        shift: u32,
+        revised_opacity: u32,
+        _pad1: u32,
+        _pad2: u32,
+    }
 }
 
 impl Cfg {

@@ -5,6 +5,7 @@
 //! Cost (benches/train.rs, GSD_BENCH_CKPT, lavapipe, 50K Gaussians): ~130 ms of a ~9.5 s
 //! step, about 1.4%, the readback of its 11 words included.
 
+use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
 use crate::render::raster::{GpuGrads, GpuSplats};
 use wgpu::Buffer;
@@ -28,13 +29,15 @@ pub const TENSORS: [&str; 11] = [
     "sh",
 ];
 
-#[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Check {
-    n: u32,
-    base: u32,
-    slot: u32,
-    _pad: u32,
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Check {
+        n: u32,
+        base: u32,
+        slot: u32,
+        _pad: u32,
+    }
 }
 
 /// A tensor with a non-finite element: its name (one of [`TENSORS`]) and the first bad index.

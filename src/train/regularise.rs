@@ -10,6 +10,7 @@
 //! - `add_assign`, for summing the depth and binocular losses' image gradients into the
 //!   photometric one, and the shifted render's parameter gradients into the train view's.
 
+use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
 use wgpu::Buffer;
 
@@ -21,17 +22,19 @@ pub fn shader_source() -> (&'static str, &'static str) {
     (SHADER, WGSL)
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Reg {
-    n: u32,
-    seed_lo: u32,
-    seed_hi: u32,
-    step: u32,
-    p: f32,
-    keep: f32,
-    ln_f: f32,
-    one_minus_f: f32,
+host_struct! {
+    #[repr(C)]
+    #[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+    pub(crate) struct Reg {
+        n: u32,
+        seed_lo: u32,
+        seed_hi: u32,
+        step: u32,
+        p: f32,
+        keep: f32,
+        ln_f: f32,
+        one_minus_f: f32,
+    }
 }
 
 /// One DropGaussian draw: the run's seed, the step (1-based) and the drop probability p in

@@ -1,7 +1,8 @@
 //! Batched matrix products (either side transposed, optional bias, f16 or f32 right-hand
 //! side, f32 accumulation) and `linear`.
 
-use crate::nn::kernels::{set_const, to_f16, MATMUL, MATMUL_ROWS};
+use crate::gpu::specialise;
+use crate::nn::kernels::{to_f16, MATMUL, MATMUL_ROWS};
 use crate::nn::tensor::{broadcast_shape, strides, DType, Tensor};
 use crate::nn::Ctx;
 use anyhow::{bail, ensure, Result};
@@ -33,6 +34,14 @@ impl GemmTile {
         bk: 16,
         tm: 8,
         tn: 8,
+    };
+    /// For adapters whose limits refuse the tile above: 64 invocations, 2 KiB.
+    pub const SMALL: GemmTile = GemmTile {
+        bm: 32,
+        bn: 32,
+        bk: 8,
+        tm: 4,
+        tn: 4,
     };
 
     pub fn invocations(self) -> u32 {
@@ -98,26 +107,27 @@ impl Variant {
 
     fn source(&self) -> String {
         let t = self.tile;
-        let mut s = MATMUL.to_string();
-        for (k, v) in [
-            ("BM", format!("{}u", t.bm)),
-            ("BN", format!("{}u", t.bn)),
-            ("BK", format!("{}u", t.bk)),
-            ("TM", format!("{}u", t.tm)),
-            ("TN", format!("{}u", t.tn)),
-            ("WG", format!("{}u", t.invocations())),
-            ("TA", self.ta.to_string()),
-            ("TB", self.tb.to_string()),
-            ("A_VEC", self.a_vec.to_string()),
-            ("B_VEC", self.b_vec.to_string()),
-            ("C_VEC", self.c_vec.to_string()),
-        ] {
-            s = set_const(&s, k, &v);
-        }
+        let s = specialise(
+            MATMUL,
+            &[
+                ("const BM", format!("{}u", t.bm)),
+                ("const BN", format!("{}u", t.bn)),
+                ("const BK", format!("{}u", t.bk)),
+                ("const TM", format!("{}u", t.tm)),
+                ("const TN", format!("{}u", t.tn)),
+                ("const WG", format!("{}u", t.invocations())),
+                ("const TA", self.ta.to_string()),
+                ("const TB", self.tb.to_string()),
+                ("const A_VEC", self.a_vec.to_string()),
+                ("const B_VEC", self.b_vec.to_string()),
+                ("const C_VEC", self.c_vec.to_string()),
+            ],
+        );
         if self.b_f16 {
-            s = to_f16(&s, "BT");
+            to_f16(&s, "BT")
+        } else {
+            s
         }
-        s
     }
 }
 
@@ -136,12 +146,15 @@ fn rows_source(ta: bool, tb: bool, b_f16: bool) -> (String, String) {
 }
 
 fn rows_specialise(src: &str, ta: bool, tb: bool, b_f16: bool) -> String {
-    let mut s = set_const(src, "TA", &ta.to_string());
-    s = set_const(&s, "TB", &tb.to_string());
+    let s = specialise(
+        src,
+        &[("const TA", ta.to_string()), ("const TB", tb.to_string())],
+    );
     if b_f16 {
-        s = to_f16(&s, "BT");
+        to_f16(&s, "BT")
+    } else {
+        s
     }
-    s
 }
 
 /// Development only: `GSD_NN_ROWS_WGSL=PATH:TM:BN` replaces the CPU-adapter kernel by the
@@ -178,13 +191,14 @@ fn rows_name(ta: bool, tb: bool, b_f16: bool) -> String {
     )
 }
 
-/// Sources of the variants the built-in kernels can compile to, for validation.
+/// Sources of the variants the built-in kernels can compile to, for validation (a tile set
+/// through [`crate::nn::CtxOptions`] is any valid one: the built-in tiles stand for them).
 pub fn variants() -> Vec<(String, String)> {
     let mut out = vec![];
     for bits in 0..8u32 {
         out.push(rows_source(bits & 1 != 0, bits & 2 != 0, bits & 4 != 0));
     }
-    for tile in [GemmTile::GPU, GemmTile::CPU] {
+    for tile in [GemmTile::GPU, GemmTile::CPU, GemmTile::SMALL] {
         for bits in 0..64u32 {
             let v = Variant {
                 tile,
@@ -279,13 +293,7 @@ impl Ctx {
         if t.invocations() > self.gpu.info.max_invocations_per_workgroup
             || wg_bytes > self.gpu.info.max_workgroup_storage
         {
-            return GemmTile {
-                bm: 32,
-                bn: 32,
-                bk: 8,
-                tm: 4,
-                tn: 4,
-            };
+            return GemmTile::SMALL;
         }
         t
     }

@@ -1,7 +1,8 @@
 //! Last-axis row ops: softmax and normalisation, and the norms built on them.
 
 use super::bits;
-use crate::nn::kernels::{set_const, ROWS};
+use crate::gpu::specialise;
+use crate::nn::kernels::ROWS;
 use crate::nn::tensor::Tensor;
 use crate::nn::Ctx;
 use anyhow::{ensure, Result};
@@ -11,7 +12,13 @@ use anyhow::{ensure, Result};
 /// one subgroup, whole or partly filled (for [`Ctx::cpu_kernels`] adapters, whose
 /// subgroups have at least 8 lanes).
 pub(crate) fn rows_subgroup_source(wg: u32) -> String {
-    set_const(&set_const(ROWS, "WG", &format!("{wg}u")), "SG", "true")
+    specialise(
+        ROWS,
+        &[
+            ("const WG", format!("{wg}u")),
+            ("const SG", "true".to_string()),
+        ],
+    )
 }
 
 impl Ctx {
