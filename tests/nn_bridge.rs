@@ -83,6 +83,47 @@ fn rgb_from_rgba_is_the_channel_permutation() {
     assert!(ctx.rgb_from_rgba(&ctx.zeros(&[4, 4, 3]).unwrap()).is_err());
 }
 
+/// Frames from several buffers stack in order; `rgba_from_rgb` is `rgb_from_rgba`'s adjoint:
+/// ⟨rgb_from_rgba(a), g⟩ = ⟨a, rgba_from_rgb(g)⟩ for any a and g, with alpha 0.
+#[test]
+fn frames_stack_from_buffers_and_rgba_from_rgb_is_the_adjoint() {
+    let ctx = common::ctx();
+    let gpu = &*ctx.gpu;
+    let (f, h, w) = (3, 4, 5);
+    let n = h * w * 4;
+    let frames: Vec<Vec<f32>> = (0..f).map(|i| pattern(n + 8, i as u32)).collect();
+    let bufs: Vec<_> = frames.iter().map(|d| gpu.buffer_from("frame", d)).collect();
+    // every frame read from element 2 of its buffer
+    let regions: Vec<_> = bufs.iter().map(|b| (b, 8u64)).collect();
+    let t = ctx.tensor_from_buffers(&regions, &[h, w, 4]).unwrap();
+    assert_eq!(t.shape(), &[f, h, w, 4]);
+    let want: Vec<f32> = frames.iter().flat_map(|d| d[2..2 + n].to_vec()).collect();
+    assert_eq!(ctx.to_vec(&t), want);
+    let e = ctx.tensor_from_buffers(&regions, &[h, w, 5]).unwrap_err();
+    assert!(format!("{e}").contains("past the end"), "{e}");
+
+    let g = pattern(f * 3 * h * w, 42);
+    let gt = ctx.from_slice(&g, &[f, 3, h, w]).unwrap();
+    let back = ctx.to_vec(&ctx.rgba_from_rgb(&gt).unwrap());
+    let fwd = ctx.to_vec(&ctx.rgb_from_rgba(&t).unwrap());
+    let dot = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| *x as f64 * *y as f64)
+            .sum::<f64>()
+    };
+    let (lhs, rhs) = (dot(&fwd, &g), dot(&want, &back));
+    assert!(
+        (lhs - rhs).abs() <= 1e-9 * lhs.abs().max(1.0),
+        "{lhs} vs {rhs}"
+    );
+    assert!(
+        back.iter().skip(3).step_by(4).all(|&a| a == 0.0),
+        "alpha stays 0"
+    );
+    assert!(ctx.rgba_from_rgb(&ctx.zeros(&[4, 4, 4]).unwrap()).is_err());
+}
+
 /// Rendered image → tensor → loss Σ rgb·k → gradient → `v_img` → rasterizer backward, against
 /// the same `v_img` built on the host: identical Gaussian gradients (the backward is
 /// deterministic).

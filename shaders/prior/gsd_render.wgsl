@@ -7,13 +7,10 @@
 //              fit = [scale, shift, pixels, ok] (ok 0 with < 2 pixels or a constant map).
 // align_apply: the aligned metric depth of every pixel, 0 (no depth) where m = 0, the fit
 //              failed, or the fit gives no positive finite depth.
-// rgba_to_planar:  one frame's [H*W*4] RGBA into frame f of an [F,3,H,W] tensor (RGB).
-// planar_add_rgba: the inverse: frame f of an [F,3,H,W] gradient added into the RGB
-//                  channels of a frame's [H*W*4] v_img (alpha untouched).
+// (Frames move between the rasterizer's RGBA buffers and tensors through src/nn/bridge.rs.)
 
 struct Params {
-    // pixels (or elements); inverse (1: m is inverse depth) or the first element of the
-    // frame in the planar tensor; 0; 0
+    // pixels (or elements); inverse (1: m is inverse depth); 0; 0
     dims: vec4<u32>,
 }
 
@@ -22,12 +19,6 @@ struct Params {
 @group(0) @binding(2) var<storage, read> depth: array<f32>;
 @group(0) @binding(3) var<storage, read_write> fit: array<f32>;
 @group(0) @binding(4) var<storage, read_write> aligned: array<f32>;
-// [H*W*4] a frame's image (rgba_to_planar) or its v_img (planar_add_rgba)
-@group(0) @binding(7) var<storage, read> rgba: array<f32>;
-@group(0) @binding(8) var<storage, read_write> v_rgba: array<f32>;
-// [F,3,H,W] frames (written) or their gradient (read)
-@group(0) @binding(9) var<storage, read_write> planar: array<f32>;
-@group(0) @binding(10) var<storage, read> planar_in: array<f32>;
 
 const WG: u32 = 256u;
 
@@ -125,32 +116,4 @@ fn align_apply(
         }
     }
     aligned[p] = d;
-}
-
-@compute @workgroup_size(256)
-fn rgba_to_planar(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-) {
-    let p = linear_id(wid, nwg, lid);
-    let n = P.dims.x;
-    if (p >= n) { return; }
-    for (var c = 0u; c < 3u; c = c + 1u) {
-        planar[P.dims.y + c * n + p] = rgba[4u * p + c];
-    }
-}
-
-@compute @workgroup_size(256)
-fn planar_add_rgba(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-) {
-    let p = linear_id(wid, nwg, lid);
-    let n = P.dims.x;
-    if (p >= n) { return; }
-    for (var c = 0u; c < 3u; c = c + 1u) {
-        v_rgba[4u * p + c] = v_rgba[4u * p + c] + planar_in[P.dims.y + c * n + p];
-    }
 }

@@ -30,6 +30,30 @@ impl Ctx {
         Ok(t)
     }
 
+    /// Equal regions of several buffers (one per rendered frame, each `shape`'s worth of f32
+    /// from its byte offset) stacked along a new first axis: `[regions.len(), shape...]`.
+    pub fn tensor_from_buffers(
+        &self,
+        regions: &[(&wgpu::Buffer, u64)],
+        shape: &[usize],
+    ) -> Result<Tensor> {
+        let mut full = vec![regions.len()];
+        full.extend_from_slice(shape);
+        let t = self.empty(&full)?;
+        let bytes = 4 * shape.iter().product::<usize>() as u64;
+        for (buf, offset) in regions {
+            check_region(buf, *offset, bytes)?;
+        }
+        if bytes > 0 {
+            self.with_encoder(|e| {
+                for (i, (buf, offset)) in regions.iter().enumerate() {
+                    e.copy_buffer_to_buffer(buf, *offset, t.buffer(), i as u64 * bytes, bytes);
+                }
+            });
+        }
+        Ok(t)
+    }
+
     /// `buf[offset..] += t` (f32, `t.numel()` values), submitted before this returns, so
     /// that work the caller submits afterwards (the rasterizer backward) sees the sum.
     pub fn add_into_buffer(&self, t: &Tensor, buf: &wgpu::Buffer, offset: u64) -> Result<()> {
@@ -56,6 +80,24 @@ impl Ctx {
         let mut perm: Vec<usize> = (0..r - 3).collect();
         perm.extend([r - 1, r - 3, r - 2]);
         self.permute(&rgb, &perm)
+    }
+
+    /// The adjoint of [`Ctx::rgb_from_rgba`]: `[..., 3, H, W]` → `[..., H, W, 4]` with alpha
+    /// 0, so that a gradient of the RGB planes adds into an RGBA image gradient
+    /// ([`Ctx::add_into_buffer`]).
+    pub fn rgba_from_rgb(&self, rgb: &Tensor) -> Result<Tensor> {
+        let r = rgb.rank();
+        ensure!(
+            r >= 3 && rgb.shape()[r - 3] == 3,
+            "rgba_from_rgb wants [..., 3, H, W], got {:?}",
+            rgb.shape()
+        );
+        let mut perm: Vec<usize> = (0..r - 3).collect();
+        perm.extend([r - 2, r - 1, r - 3]);
+        let hwc = self.permute(rgb, &perm)?;
+        let mut pads = vec![(0, 0); r];
+        pads[r - 1] = (0, 1);
+        self.pad(&hwc, &pads)
     }
 }
 

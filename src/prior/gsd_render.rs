@@ -227,8 +227,6 @@ pub struct GsdRender {
     depth_loss: DepthLoss,
     align_fit: wgpu::ComputePipeline,
     align_apply: wgpu::ComputePipeline,
-    to_planar: wgpu::ComputePipeline,
-    add_planar: wgpu::ComputePipeline,
     scratch: Mutex<Option<ScratchGrads>>,
 }
 
@@ -248,8 +246,6 @@ impl GsdRender {
             depth_loss: DepthLoss::new(gpu),
             align_fit: p("align_fit"),
             align_apply: p("align_apply"),
-            to_planar: p("rgba_to_planar"),
-            add_planar: p("planar_add_rgba"),
             scratch: Mutex::new(None),
         }
     }
@@ -289,38 +285,11 @@ impl GsdRender {
     /// device, which must be the rasterizer's. Untracked: call `with_grad` to take the prior's
     /// gradient with respect to it.
     pub fn frames_tensor(&self, ctx: &Ctx, r: &TrajectoryRender) -> Result<Tensor> {
-        let gpu = &*ctx.gpu;
         let (h, w) = (r.height as usize, r.width as usize);
-        let px = h * w;
-        ensure!(
-            r.frames.len() * 3 * px <= u32::MAX as usize,
-            "GSD frames: too many pixels"
-        );
-        let t = ctx.zeros(&[r.frames.len(), 3, h, w])?;
-        // the clear is recorded on ctx's encoder: submit it before the kernels that fill t
-        ctx.flush();
-        let mut enc = gpu.device.create_command_encoder(&Default::default());
-        for (i, f) in r.frames.iter().enumerate() {
-            let params = gpu.params(
-                "planar_params",
-                &Params {
-                    dims: [px as u32, (i * 3 * px) as u32, 0, 0],
-                },
-            );
-            dispatch(
-                gpu,
-                &mut enc,
-                &self.to_planar,
-                &[
-                    (0, params.as_entire_binding()),
-                    (7, f.img.as_entire_binding()),
-                    (9, t.buffer().as_entire_binding()),
-                ],
-                (px as u64).div_ceil(WG) as u32,
-            );
-        }
-        gpu.queue.submit(Some(enc.finish()));
-        Ok(t)
+        let _ng = ctx.no_grad();
+        let regions: Vec<_> = r.frames.iter().map(|f| (&f.img, 0)).collect();
+        let rgba = ctx.tensor_from_buffers(&regions, &[h, w, 4])?;
+        ctx.rgb_from_rgba(&rgba)
     }
 
     /// The warped-depth targets of every frame of `r` (paper Eq. 12–14): `mono` (y^j at the
@@ -519,47 +488,14 @@ impl GsdRender {
                     &zero_depth
                 }
             };
-            if let Some(g) = &grad_frames {
-                self.add_frame_gradient(gpu, &mut enc, g, i, &v_img, px)?;
-            }
             gpu.queue.submit(Some(enc.finish()));
+            if let Some(g) = &grad_frames {
+                // v_img[RGB] += frame i of the [F,3,H,W] gradient, before its backward
+                let rgba = ctx.rgba_from_rgb(&ctx.narrow(g, 0, i, 1)?)?;
+                ctx.add_into_buffer(&rgba, &v_img, 0)?;
+            }
             scratch.backward_into(gpu, rast, splats, frame, &v_img, v_depth, into);
         }
-        Ok(())
-    }
-
-    /// Records `v_img[RGB] += g[i]` (frame `i` of an `[F,3,H,W]` f32 gradient).
-    fn add_frame_gradient(
-        &self,
-        gpu: &Gpu,
-        enc: &mut wgpu::CommandEncoder,
-        g: &Tensor,
-        i: usize,
-        v_img: &Buffer,
-        px: u64,
-    ) -> Result<()> {
-        let base = i as u64 * 3 * px;
-        ensure!(
-            base + 3 * px <= u32::MAX as u64,
-            "GSD backward: too many pixels"
-        );
-        let params = gpu.params(
-            "planar_params",
-            &Params {
-                dims: [px as u32, base as u32, 0, 0],
-            },
-        );
-        dispatch(
-            gpu,
-            enc,
-            &self.add_planar,
-            &[
-                (0, params.as_entire_binding()),
-                (8, v_img.as_entire_binding()),
-                (10, g.buffer().as_entire_binding()),
-            ],
-            px.div_ceil(WG) as u32,
-        );
         Ok(())
     }
 }
