@@ -22,10 +22,9 @@ use gsd::nets::svd_vae::AutoencoderKLTemporalDecoder;
 use gsd::nets::{ClipVisionModel, DptForDepthEstimation, ViTModel, Weights};
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::backend::GsdNets;
-use gsd::prior::gsd_render::{
-    prior_size_in, trajectory_cameras, GsdRender, PriorMono, TrajectoryDepthConfig,
-};
+use gsd::prior::gsd_render::{prior_size_in, trajectory_cameras, GsdRender, TrajectoryDepthConfig};
 use gsd::prior::gsd_step::{self, GsdSettings, Semantic, StepInputs};
+use gsd::prior::mono_depth::MonoMap;
 use gsd::render::demo::random_scene;
 use gsd::render::raster::{GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
@@ -70,7 +69,7 @@ fn main() {
         let into = GpuGrads::new(&gpu, &gs);
         let px = (w * h) as usize;
         let mono: Vec<f32> = (0..px).map(|p| 1.0 + (p % w as usize) as f32).collect();
-        let pm = PriorMono::new(&gpu, &mono, (w, h), (w, h), true).unwrap();
+        let pm = MonoMap::resized(&gpu, &mono, (w, h), (w, h), true).unwrap();
         let grad = ctx
             .from_slice(
                 &vec![1e-3; FRAMES * 3 * px],
@@ -178,7 +177,7 @@ fn tiny_step(gpu: &Gpu, ctx: &Ctx, g: &GsdRender, rast: &Rasterizer, runs: usize
     let settings = RenderSettings::default();
     let px = (w * h) as usize;
     let mono: Vec<f32> = (0..px).map(|p| 1.0 + (p % w as usize) as f32).collect();
-    let pm = PriorMono::new(gpu, &mono, (w, h), (w, h), true).unwrap();
+    let pm = MonoMap::resized(gpu, &mono, (w, h), (w, h), true).unwrap();
     let dcfg = TrajectoryDepthConfig::default();
     let r = g.render(gpu, rast, &gs, &cams, &settings).unwrap();
     let frames = g.frames_tensor(ctx, &r).unwrap();

@@ -4,18 +4,22 @@
 # oracle noise 0 (a perfect prior) and an imperfect level, beside --prior none and a run on
 # every view. Prints one Markdown row per run (test and train-view PSNR); runs resume.
 #
-#   scripts/oracle_sweep.sh [--out DIR] [--bin PATH] [--noise N] [--iters K]
+# The split is tests/train_oracle.rs's: 2 views from random initial points (`--init`).
+#
+#   scripts/oracle_sweep.sh [--out DIR] [--bin PATH] [--noise N] [--iters K] [--init MODE]
 set -euo pipefail
 out=runs/oracle_sweep
 bin=target/release/gsd
 noise=1.0
 iters=300
+init=random
 while [ $# -gt 0 ]; do
     case "$1" in
         --out) out=$2; shift 2 ;;
         --bin) bin=$2; shift 2 ;;
         --noise) noise=$2; shift 2 ;;
         --iters) iters=$2; shift 2 ;;
+        --init) init=$2; shift 2 ;;
         *) echo "oracle_sweep.sh: unknown argument $1" >&2; exit 2 ;;
     esac
 done
@@ -31,7 +35,8 @@ run() { # NAME VIEWS ARGS… → one table row
     local dir="$out/$name"
     if [ ! -f "$dir/ckpt_$(printf %06d "$iters").safetensors" ]; then
         rm -rf "$dir"
-        "$bin" train --scene synthetic --views "$views" --iters "$iters" --quiet --out "$dir" "$@" \
+        "$bin" train --scene synthetic --views "$views" --iters "$iters" --set init="$init" \
+            --quiet --out "$dir" "$@" \
             > "$out/$name.log" 2>&1
     fi
     printf '| %s | %s | %s |\n' "$name" "$(psnr "$dir")" "$(psnr "$dir" --train-views)"
@@ -48,7 +53,7 @@ for w in 1e-3 1e-2 1e-4 1e-1; do
     done
 done
 # the guidance part of the update is ~1e-3·ρ of the unguided part here (log.jsonl)
-for rho in 0.01 0.1 1 10 100 1000; do
+for rho in 1 10 100 1000; do
     run "pixel_rho${rho}_noise0" 2 "${oracle[@]}" --set gsd.update.semantic=pixel \
         --set gsd.update.rho="$rho"
 done

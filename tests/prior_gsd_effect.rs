@@ -16,11 +16,12 @@ use gsd::nn::{Ctx, Tensor};
 use gsd::prior::backend::GsdNets;
 use gsd::prior::ddim::{invert, x0_estimate, Levels};
 use gsd::prior::gsd::{gsd_update, guided_prediction, GuidanceForm, Omega, UpdateSettings};
-use gsd::prior::gsd_render::{trajectory_cameras, GsdRender, PriorMono, TrajectoryDepthConfig};
+use gsd::prior::gsd_render::{trajectory_cameras, GsdRender, TrajectoryDepthConfig};
 use gsd::prior::gsd_step::{
     condition, encode_latents, guidance_energy, predict_eps, Calls, GsdSettings, Semantic,
 };
 use gsd::prior::guidance::{depth_guidance_distance, pearson_distance, GuidancePath};
+use gsd::prior::mono_depth::MonoMap;
 use gsd::prior::oracle::{closed_form_eps, posterior_eps};
 use gsd::render::raster::{GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
@@ -95,7 +96,7 @@ fn depth_guidance_energy_is_lowest_at_the_true_geometry() {
     };
     // y^j's "DPT" map: the exact inverse depth of frame 1 (v_j)
     let mono_host: Vec<f32> = inv(&z[0]).iter().map(|&v| v as f32).collect();
-    let mono = PriorMono::new(&gpu, &mono_host, (w, h), (w, h), true).unwrap();
+    let mono = MonoMap::resized(&gpu, &mono_host, (w, h), (w, h), true).unwrap();
     let cfg = TrajectoryDepthConfig::default();
     let targets = render
         .warped_targets(&gpu, &ctx, &traj, &mono, &cfg)

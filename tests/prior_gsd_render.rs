@@ -10,9 +10,10 @@ use common::{rel_err, to_f64};
 use gsd::gpu::Gpu;
 use gsd::loss::depth::{depth_loss_f64, DepthLossConfig, DepthSpace, MonoDepth};
 use gsd::prior::gsd_render::{
-    prior_camera, prior_size, read_alignment, trajectory_cameras, GsdRender, PriorMono,
-    TrajectoryDepthConfig, TrajectoryRender,
+    prior_camera, prior_size, read_alignment, trajectory_cameras, GsdRender, TrajectoryDepthConfig,
+    TrajectoryRender,
 };
+use gsd::prior::mono_depth::MonoMap;
 use gsd::prior::warp::{align_scale_shift, warp_depth_cpu};
 use gsd::render::raster::{GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::reference::{render_params, RefParams};
@@ -207,7 +208,7 @@ fn warped_targets_recover_the_rendered_depth() {
             }
         })
         .collect();
-    let pm = PriorMono::new(gpu, &mono, PRIOR, PRIOR, true).unwrap();
+    let pm = MonoMap::resized(gpu, &mono, PRIOR, PRIOR, true).unwrap();
     let cfg = TrajectoryDepthConfig::default();
     let t = g.warped_targets(gpu, &ctx, &r, &pm, &cfg).unwrap();
     let (fit, pixels) = read_alignment(gpu, &t, true).expect("a fit");
@@ -260,7 +261,7 @@ fn warped_targets_match_the_host_alignment_and_warp() {
         })
         .collect();
     let cfg = TrajectoryDepthConfig::default();
-    let pm = PriorMono::new(gpu, &mono, TRAIN, PRIOR, true).unwrap();
+    let pm = MonoMap::resized(gpu, &mono, TRAIN, PRIOR, true).unwrap();
     let t = g.warped_targets(gpu, &ctx, &r, &pm, &cfg).unwrap();
     let resized = gsd::prior::mono_depth::resize_bilinear(&mono, tw, th, PRIOR.0, PRIOR.1);
     assert_eq!(gpu.read::<f32>(&pm.map, resized.len()), resized);
@@ -312,14 +313,14 @@ fn warped_targets_match_the_host_alignment_and_warp() {
     assert!(share > 0.3 && share < 1.0, "share {share}");
 
     // a constant map has no fit: every target is empty
-    let flat = PriorMono::new(gpu, &vec![0.5; px], PRIOR, PRIOR, true).unwrap();
+    let flat = MonoMap::resized(gpu, &vec![0.5; px], PRIOR, PRIOR, true).unwrap();
     let t = g.warped_targets(gpu, &ctx, &r, &flat, &cfg).unwrap();
     assert!(read_alignment(gpu, &t, true).is_none());
     assert_eq!(ctx.scalar(&t.share).unwrap(), 0.0);
     // bad input: errors, not panics
-    assert!(PriorMono::new(gpu, &[1.0; 5], (2, 2), PRIOR, true).is_err());
-    assert!(PriorMono::new(gpu, &[1.0, f32::NAN, 1.0, 1.0], (2, 2), PRIOR, true).is_err());
-    let small = PriorMono::new(gpu, &[1.0; 4], (2, 2), (2, 2), true).unwrap();
+    assert!(MonoMap::resized(gpu, &[1.0; 5], (2, 2), PRIOR, true).is_err());
+    assert!(MonoMap::resized(gpu, &[1.0, f32::NAN, 1.0, 1.0], (2, 2), PRIOR, true).is_err());
+    let small = MonoMap::resized(gpu, &[1.0; 4], (2, 2), (2, 2), true).unwrap();
     assert!(g.warped_targets(gpu, &ctx, &r, &small, &cfg).is_err());
 }
 
@@ -451,7 +452,7 @@ fn depth_loss_matches_f64_and_finite_differences() {
     let mono: Vec<f32> = (0..px)
         .map(|p| 0.3 + ((p % 128) as f32 / 128.0) + 0.5 * ((p / 128) as f32 / 10.0).cos())
         .collect();
-    let pm = PriorMono::new(gpu, &mono, PRIOR, PRIOR, true).unwrap();
+    let pm = MonoMap::resized(gpu, &mono, PRIOR, PRIOR, true).unwrap();
     let cfg = TrajectoryDepthConfig {
         alpha_min: 0.5,
         weight: 0.7,

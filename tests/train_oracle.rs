@@ -1,9 +1,11 @@
 //! The GSD loop end to end, judged by what it does to a scene: with the oracle prior (a video
 //! model that has seen the synthetic scene's ground truth) a few-shot run beats the same run
 //! without a prior on the test views, and the same run with the update reversed does worse,
-//! so the test can fail. Settings: the `synthetic_oracle` preset (2 views, 300 steps;
-//! docs/gsd_oracle.md has the sweep behind it). Measured on lavapipe: none 28.07 dB, oracle
-//! 28.94 (+0.87; the bar of +1 dB is not met yet), reversed 4.3.
+//! so the test can fail. The split: the synthetic scene's 2 views from random initial points
+//! (the `synthetic_oracle` preset's `init`; with the scene's own points the geometry is given
+//! and a prior has little to add), 300 steps, GSD from step 50 on every step.
+//! docs/gsd_oracle.md has the sweep behind the settings and the runs on every view. Measured
+//! on lavapipe: none 19.88 dB, oracle 21.64 (+1.76), reversed 6.3; every view 22.19.
 
 mod common;
 
@@ -22,7 +24,7 @@ fn train_and_eval(out: &Path, extra: &[&str]) -> f64 {
     let bin = env!("CARGO_BIN_EXE_gsd");
     let o = Command::new(bin)
         .args(["train", "--scene", "synthetic", "--views", VIEWS, "--quiet"])
-        .args(["--iters", ITERS])
+        .args(["--iters", ITERS, "--set", "init=random"])
         .args(extra)
         .arg("--out")
         .arg(out)
@@ -52,8 +54,8 @@ fn the_oracle_prior_improves_a_few_shot_scene_and_its_reverse_does_not() {
     let p_reverse = train_and_eval(&reverse, &rev);
     eprintln!("test PSNR: none {p_none:.3}, oracle {p_oracle:.3}, reversed {p_reverse:.3}");
     assert!(
-        p_oracle >= p_none + 0.5,
-        "the oracle prior gained {:.3} dB (at least 0.5 expected)",
+        p_oracle >= p_none + 1.0,
+        "the oracle prior gained {:.3} dB (at least 1 expected)",
         p_oracle - p_none
     );
     assert!(

@@ -7,7 +7,7 @@
 //! One step, as the trainer drives it:
 //! 1. [`trajectory_cameras`]: v_j at frame 1, v_k at frame s, at [`prior_size`].
 //! 2. [`GsdRender::render`], then [`GsdRender::frames_tensor`] for the VAE encoder.
-//! 3. [`GsdRender::warped_targets`]: y^j's monocular map ([`PriorMono`], resized once per view
+//! 3. [`GsdRender::warped_targets`]: y^j's monocular map ([`MonoMap`], resized once per view
 //!    to the prior size) aligned to the Gaussians' depth at v_j (frame 1 of the trajectory is
 //!    v_j at the prior size, so no extra render is needed) and warped into every frame.
 //! 4. [`GsdRender::depth_loss`] (Eq. 13–14 per frame, the mean over frames times λ_depth).
@@ -28,7 +28,7 @@ use crate::loss::depth::{
     read_depth_loss, DepthLoss, DepthLossConfig, DepthLossOutput, DepthSpace, MonoDepth,
 };
 use crate::nn::{Ctx, Tensor};
-use crate::prior::mono_depth::resize_bilinear;
+use crate::prior::mono_depth::MonoMap;
 use crate::render::grads::ScratchGrads;
 use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::{Camera, RenderSettings};
@@ -106,55 +106,6 @@ pub struct TrajectoryRender {
     pub frames: Vec<Frame>,
     pub width: u32,
     pub height: u32,
-}
-
-/// y^j's monocular depth at the prior size, on the device (what depends only on the train
-/// image, so the trainer makes it once per view).
-pub struct PriorMono {
-    /// `[H*W]` at the prior size; 0 = no depth.
-    pub map: Buffer,
-    pub width: u32,
-    pub height: u32,
-    /// The map is inverse depth (DPT's relative disparity, read with `MonoDepth::Negated` or
-    /// `Inverse` by the depth loss): it is fitted to 1/depth, as [`super::warp`] documents.
-    pub inverse: bool,
-}
-
-impl PriorMono {
-    /// Resizes a `map_w`×`map_h` map (train resolution, as `Trainer::set_mono_depth` gets it)
-    /// to `w`×`h` with [`resize_bilinear`] (pixel centres aligned, zeros = no depth, which
-    /// matches [`prior_camera`]'s intrinsics) and uploads it.
-    pub fn new(
-        gpu: &Gpu,
-        map: &[f32],
-        (map_w, map_h): (u32, u32),
-        (w, h): (u32, u32),
-        inverse: bool,
-    ) -> Result<PriorMono> {
-        ensure!(
-            map_w > 0 && map_h > 0 && map.len() == map_w as usize * map_h as usize,
-            "monocular depth map: {} values for a {map_w}x{map_h} image",
-            map.len()
-        );
-        ensure!(
-            w > 0 && h > 0,
-            "monocular depth map: empty prior size {w}x{h}"
-        );
-        if let Some(i) = map.iter().position(|v| !v.is_finite()) {
-            anyhow::bail!(
-                "monocular depth map: non-finite value at pixel ({}, {})",
-                i % map_w as usize,
-                i / map_w as usize
-            );
-        }
-        let resized = resize_bilinear(map, map_w, map_h, w, h);
-        Ok(PriorMono {
-            map: gpu.buffer_from("prior_mono", &resized),
-            width: w,
-            height: h,
-            inverse,
-        })
-    }
 }
 
 /// The warped-depth targets of one trajectory (paper Eq. 12).
@@ -301,7 +252,7 @@ impl GsdRender {
         gpu: &Gpu,
         ctx: &Ctx,
         r: &TrajectoryRender,
-        mono: &PriorMono,
+        mono: &MonoMap,
         cfg: &TrajectoryDepthConfig,
     ) -> Result<WarpedTargets> {
         ensure!(
@@ -352,7 +303,7 @@ impl GsdRender {
         &self,
         gpu: &Gpu,
         enc: &mut wgpu::CommandEncoder,
-        mono: &PriorMono,
+        mono: &MonoMap,
         depth: &Buffer,
         px: u64,
     ) -> Result<(Buffer, Buffer)> {

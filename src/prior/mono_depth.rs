@@ -272,3 +272,74 @@ pub fn valid_mask(map: &[f32]) -> Option<Vec<f32>> {
     map.contains(&0.0)
         .then(|| map.iter().map(|&v| (v != 0.0) as u32 as f32).collect())
 }
+
+/// A monocular depth map on the device: `[H*W]`, 0 = no depth, with its valid-pixel mask when
+/// it has pixels without depth. `inverse`: the map is inverse depth (DPT's relative
+/// disparity), so depth is fitted to its reciprocal ([`super::warp`]). The trainer keeps one
+/// per train view at the train resolution (the depth loss); the GSD prior one of y^j at the
+/// prior size.
+pub struct MonoMap {
+    pub map: wgpu::Buffer,
+    pub mask: Option<wgpu::Buffer>,
+    pub width: u32,
+    pub height: u32,
+    pub inverse: bool,
+}
+
+impl MonoMap {
+    /// Uploads a `w`×`h` map (finite values; errors name the pixel).
+    pub fn upload(gpu: &Gpu, map: &[f32], (w, h): (u32, u32), inverse: bool) -> Result<MonoMap> {
+        ensure!(
+            w > 0 && h > 0 && map.len() == w as usize * h as usize,
+            "monocular depth map: {} values for a {w}x{h} image",
+            map.len()
+        );
+        if let Some(i) = map.iter().position(|v| !v.is_finite()) {
+            bail!(
+                "monocular depth map: non-finite value at pixel ({}, {})",
+                i % w as usize,
+                i / w as usize
+            );
+        }
+        Ok(MonoMap {
+            map: gpu.buffer_from("mono_depth", map),
+            mask: valid_mask(map).map(|m| gpu.buffer_from("mono_mask", &m)),
+            width: w,
+            height: h,
+            inverse,
+        })
+    }
+
+    /// A `map_w`×`map_h` map resized to `w`×`h` with [`resize_bilinear`] (pixel centres
+    /// aligned, zeros = no depth), then uploaded.
+    pub fn resized(
+        gpu: &Gpu,
+        map: &[f32],
+        (map_w, map_h): (u32, u32),
+        (w, h): (u32, u32),
+        inverse: bool,
+    ) -> Result<MonoMap> {
+        ensure!(
+            map_w > 0 && map_h > 0 && map.len() == map_w as usize * map_h as usize,
+            "monocular depth map: {} values for a {map_w}x{map_h} image",
+            map.len()
+        );
+        ensure!(
+            w > 0 && h > 0,
+            "monocular depth map: empty target size {w}x{h}"
+        );
+        if let Some(i) = map.iter().position(|v| !v.is_finite()) {
+            bail!(
+                "monocular depth map: non-finite value at pixel ({}, {})",
+                i % map_w as usize,
+                i / map_w as usize
+            );
+        }
+        MonoMap::upload(
+            gpu,
+            &resize_bilinear(map, map_w, map_h, w, h),
+            (w, h),
+            inverse,
+        )
+    }
+}

@@ -18,10 +18,11 @@ use crate::prior::backend::{
     Backend, BackendKind, GsdNets, DINO_DEFAULT, DPT_DEFAULT, SVD_DEFAULT,
 };
 use crate::prior::gsd_render::{
-    prior_size_in, trajectory_cameras, GsdRender, PriorMono, TrajectoryDepthConfig,
-    TrajectoryDepthLoss, TrajectoryRender,
+    prior_size_in, trajectory_cameras, GsdRender, TrajectoryDepthConfig, TrajectoryDepthLoss,
+    TrajectoryRender,
 };
 use crate::prior::gsd_step::{self, GsdCondition, GsdSettings, StepInputs};
+use crate::prior::mono_depth::MonoMap;
 use crate::prior::oracle::OracleConfig;
 use crate::prior::pick_pair;
 use crate::prior::video::Trajectory;
@@ -257,7 +258,7 @@ pub struct Gsd {
     second: usize,
     train: Vec<usize>,
     conds: HashMap<(usize, usize), GsdCondition>,
-    monos: HashMap<usize, PriorMono>,
+    monos: HashMap<usize, MonoMap>,
     pair: (usize, usize),
     t: usize,
     traj: Option<TrajectoryRender>,
@@ -385,7 +386,7 @@ impl Gsd {
             }
         };
         // DPT predicts relative inverse depth
-        let m = PriorMono::new(gpu, &host, (w, h), (w, h), true)?;
+        let m = MonoMap::resized(gpu, &host, (w, h), (w, h), true)?;
         self.monos.insert(j, m);
         Ok(())
     }

@@ -15,6 +15,7 @@
 use super::log::LogRecord;
 use super::regularise::Regularisers;
 use crate::gpu::Gpu;
+pub use crate::prior::mono_depth::MonoMap;
 use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::{Camera, RenderSettings};
 use crate::rng::Rng;
@@ -22,14 +23,6 @@ use crate::scene::{Scene, Split};
 use anyhow::Result;
 use std::collections::HashMap;
 use wgpu::Buffer;
-
-/// A train view's monocular depth map on the GPU, its host copy, and its valid-pixel mask when
-/// it has pixels without depth (see [`crate::prior::mono_depth`]).
-pub struct MonoMap {
-    pub map: Buffer,
-    pub host: Vec<f32>,
-    pub mask: Option<Buffer>,
-}
 
 /// What an objective may read about a step before anything is rendered.
 pub struct StepInfo<'a> {

@@ -21,8 +21,9 @@ use super::objective::{BySize, MonoMap, Objective, StepCtx, StepInfo};
 use super::objectives::{Binocular, DepthCorrelation, Photometric};
 use super::regularise::{DropDraw, Regularisers};
 use crate::gpu::Gpu;
+use crate::loss::depth::MonoDepth;
 use crate::nn::abandon;
-use crate::prior::mono_depth::{self, MonoDepthMaps};
+use crate::prior::mono_depth::MonoDepthMaps;
 use crate::render::raster::{new_stats, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::RenderSettings;
 use crate::rng::Rng;
@@ -281,10 +282,11 @@ impl<'g> Trainer<'g> {
                 view.camera.width,
                 view.camera.height
             );
-            let mask = mono_depth::valid_mask(map).map(|m| self.gpu.buffer_from("mono_mask", &m));
-            let host = map.clone();
-            let map = self.gpu.buffer_from("mono_depth", map);
-            self.mono.insert(v, MonoMap { map, host, mask });
+            let size = (view.camera.width, view.camera.height);
+            let inverse = self.cfg.depth.mono != MonoDepth::AsGiven;
+            let m = MonoMap::upload(self.gpu, map, size, inverse)
+                .with_context(|| format!("train view {}", view.name))?;
+            self.mono.insert(v, m);
         }
         Ok(())
     }
