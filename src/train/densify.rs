@@ -6,12 +6,17 @@
 //! parameter and Adam-moment array is then gathered into a new buffer. Outputs stay in parent
 //! order (3DGS appends new Gaussians at the end; rendering does not depend on the order).
 //! Only the new count and three totals are read back.
+//!
+//! [`Densify`] is the [`Strategy`] that runs it on 3DGS's schedule, with the opacity resets.
 
 use super::adam::{Adam, Moments};
+use super::config::TrainConfig;
+use super::strategy::{HookCtx, Params, Strategy};
+use super::trainer::every;
 use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
-use crate::render::raster::{new_stats, GpuSplats};
-use anyhow::Result;
+use crate::render::raster::{new_stats, GpuGrads, GpuSplats};
+use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use wgpu::Buffer;
 
@@ -460,4 +465,78 @@ pub fn reset_opacity(
     }
     enc.clear_buffer(&adam.m.opacities, 0, None);
     enc.clear_buffer(&adam.v.opacities, 0, None);
+}
+
+/// 3DGS's densify-and-prune and opacity reset schedule, after the step is measured: densify
+/// every `interval` steps in from < step < until, reset opacities every
+/// `opacity_reset_interval` steps (and once at `from` on a fixed white background) before
+/// `until`.
+pub struct Densify {
+    cfg: DensifyConfig,
+    until: u32,
+    seed: u64,
+    white: bool,
+    /// What the last densification did, for the progress output.
+    last: Option<(u32, DensifyReport)>,
+}
+
+/// On when the config's `densify.enabled` is.
+pub fn make(cfg: &TrainConfig) -> Option<Box<dyn Strategy>> {
+    cfg.densify.enabled.then(|| {
+        Box::new(Densify {
+            cfg: cfg.densify,
+            until: cfg.densify_until(),
+            seed: cfg.seed,
+            white: cfg.background == [1.0; 3] && !cfg.random_background,
+            last: None,
+        }) as Box<dyn Strategy>
+    })
+}
+
+impl Densify {
+    fn densify(&mut self, cx: &HookCtx, p: &mut Params) -> Result<()> {
+        let d = &self.cfg;
+        let past_reset = d.opacity_reset_interval > 0 && cx.it > d.opacity_reset_interval;
+        let cfg = DensifyConfig {
+            max_screen_size: if past_reset { d.max_screen_size } else { None },
+            ..*d
+        };
+        // A seed per step keeps split sampling reproducible without extra state.
+        let seed = self.seed ^ (cx.it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let report = densify_and_prune(cx.gpu, p.splats, p.adam, p.stats, &cfg, cx.extent, seed)
+            .with_context(|| format!("densification at step {}", cx.it))?;
+        self.last = Some((cx.it, report));
+        *p.grads = GpuGrads::new(cx.gpu, p.splats);
+        Ok(())
+    }
+}
+
+impl Strategy for Densify {
+    fn name(&self) -> &'static str {
+        "densify"
+    }
+
+    fn after_step(&mut self, cx: &HookCtx, p: &mut Params) -> Result<()> {
+        let (it, d) = (cx.it, self.cfg);
+        if it >= self.until {
+            return Ok(());
+        }
+        if it > d.from && it.is_multiple_of(d.interval) {
+            self.densify(cx, p)?;
+        }
+        if every(it, d.opacity_reset_interval) || (self.white && it == d.from) {
+            let mut enc = cx.gpu.device.create_command_encoder(&Default::default());
+            reset_opacity(cx.gpu, &mut enc, p.splats, p.adam, d.opacity_reset_value);
+            cx.gpu.queue.submit(Some(enc.finish()));
+        }
+        Ok(())
+    }
+
+    fn take_note(&mut self) -> Option<String> {
+        let (at, d) = self.last.take()?;
+        Some(format!(
+            "densify at step {at}: {} cloned, {} split, {} pruned: {} -> {} Gaussians",
+            d.cloned, d.split, d.pruned, d.n_before, d.n_after
+        ))
+    }
 }

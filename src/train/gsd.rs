@@ -11,7 +11,7 @@
 //! conditioning, y^j's DPT depth) is cached.
 
 use super::log::LogRecord;
-use super::objective::{Objective, StepCtx, StepInfo};
+use super::objective::{Objective, Setup, StepCtx, StepInfo};
 use crate::gpu::Gpu;
 use crate::nn::{Ctx, Tensor};
 use crate::prior::backend::{
@@ -456,7 +456,20 @@ fn stream(seed: u64, step: u64, purpose: u64) -> Rng {
     Rng::new(a ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
+/// In the run when `gsd.enabled` (its networks load here).
+pub fn make(s: &Setup) -> Result<Option<Box<dyn Objective>>> {
+    if !s.cfg.gsd.enabled {
+        return Ok(None);
+    }
+    let g = Gsd::new(s.gpu, s.scene, &s.split.train, &s.cfg.gsd, s.cfg.seed)?;
+    Ok(Some(Box::new(g)))
+}
+
 impl Objective for Gsd {
+    fn name(&self) -> &'static str {
+        "gsd"
+    }
+
     fn prepare(&mut self, info: &StepInfo, _rng: &mut Rng) -> Result<bool> {
         let on = self.cfg.active(info.it);
         if on {

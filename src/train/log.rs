@@ -5,8 +5,9 @@ use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
 
-/// One line of `log.jsonl`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// One line of `log.jsonl`. The trainer fills the photometric fields; each objective and
+/// strategy fills its own in its `record` (the others stay at their defaults, left out).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LogRecord {
     pub step: u32,
     pub loss: f32,

@@ -11,9 +11,16 @@
 //!    parameter gradients after the train view's backward.
 //!
 //! [`Objective::record`] then reads back what the log shows (only at measured steps).
+//!
+//! The photometric loss is the trainer's own (it owns the train view's `v_img`); every other
+//! objective is made by one line of [`OBJECTIVES`]: adding one is its file (its `impl
+//! Objective`, a `make` function and the log fields its `record` fills), its config section
+//! and that line.
 
+use super::config::TrainConfig;
 use super::log::LogRecord;
 use super::regularise::Regularisers;
+use super::{gsd, objectives};
 use crate::gpu::Gpu;
 use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
 use crate::render::{Camera, RenderSettings};
@@ -92,8 +99,39 @@ impl ImageGrads {
     }
 }
 
+/// What objectives are made from.
+pub struct Setup<'a> {
+    pub gpu: &'a Gpu,
+    pub scene: &'a Scene,
+    pub split: &'a Split,
+    pub cfg: &'a TrainConfig,
+}
+
+/// Makes an objective from the config (`None`: the config leaves it out of the run).
+pub type MakeObjective = fn(&Setup) -> Result<Option<Box<dyn Objective>>>;
+
+/// The objectives after the photometric loss, in the order they act: depth correlation,
+/// binocular consistency, then (when on) the GSD prior, whose networks load here.
+pub const OBJECTIVES: &[MakeObjective] = &[
+    objectives::make_depth,
+    objectives::make_binocular,
+    gsd::make,
+];
+
+/// The objectives of a run, in [`OBJECTIVES`] order.
+pub fn objectives(s: &Setup) -> Result<Vec<Box<dyn Objective>>> {
+    let mut v = Vec::new();
+    for make in OBJECTIVES {
+        v.extend(make(s)?);
+    }
+    Ok(v)
+}
+
 /// One training objective (module docs).
 pub trait Objective {
+    /// Its name, for listings and tests.
+    fn name(&self) -> &'static str;
+
     /// Whether it acts at this step (decided once per step, before rendering).
     fn prepare(&mut self, info: &StepInfo, rng: &mut Rng) -> Result<bool>;
 

@@ -5,7 +5,7 @@
 
 use super::config::{BinocularConfig, DepthConfig};
 use super::log::LogRecord;
-use super::objective::{BySize, ImageGrads, Objective, StepCtx, StepInfo};
+use super::objective::{BySize, ImageGrads, Objective, Setup, StepCtx, StepInfo};
 use crate::gpu::Gpu;
 use crate::loss::binocular::{
     read_binocular_loss, shifted_camera, BinocularLoss, BinocularOutput, BinocularParams,
@@ -97,7 +97,16 @@ impl DepthCorrelation {
     }
 }
 
+/// Always in the run: it is on at steps where its weight is (and then needs the maps).
+pub fn make_depth(s: &Setup) -> Result<Option<Box<dyn Objective>>> {
+    Ok(Some(Box::new(DepthCorrelation::new(s.gpu, &s.cfg.depth))))
+}
+
 impl Objective for DepthCorrelation {
+    fn name(&self) -> &'static str {
+        "depth"
+    }
+
     fn prepare(&mut self, info: &StepInfo, _rng: &mut Rng) -> Result<bool> {
         let on = self.cfg.active(info.it);
         ensure!(
@@ -175,7 +184,16 @@ impl Binocular {
     }
 }
 
+/// Always in the run: it is on at steps where its weight is.
+pub fn make_binocular(s: &Setup) -> Result<Option<Box<dyn Objective>>> {
+    Ok(Some(Box::new(Binocular::new(s.gpu, &s.cfg.binocular))))
+}
+
 impl Objective for Binocular {
+    fn name(&self) -> &'static str {
+        "binocular"
+    }
+
     fn prepare(&mut self, info: &StepInfo, rng: &mut Rng) -> Result<bool> {
         let on = self.cfg.active(info.it);
         if on {

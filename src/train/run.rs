@@ -154,11 +154,8 @@ pub fn train(gpu: &Gpu, opts: &TrainOptions) -> Result<TrainReport> {
         } else {
             progress.tick(it);
         }
-        if let Some((at, d)) = trainer.last_densify.take() {
-            progress.note(&format!(
-                "densify at step {at}: {} cloned, {} split, {} pruned: {} -> {} Gaussians",
-                d.cloned, d.split, d.pruned, d.n_before, d.n_after
-            ));
+        for note in trainer.take_notes() {
+            progress.note(&note);
         }
         if every(it, trainer.cfg.checkpoint_every) || it == end {
             last_ckpt = Some(save_checkpoint(&trainer, &run, out)?);

@@ -4,22 +4,22 @@
 //! monocular depth maps, in the run folder), so a resumed run is bit-identical to a straight
 //! one. The run folder and the loop over steps are [`super::run`]'s.
 //!
-//! The losses are [`Objective`]s ([`super::objective`]): the photometric loss always, then in a
-//! fixed order the depth correlation loss (paper Eq. 13-14) against monocular maps and
-//! Binocular3DGS's binocular consistency loss; DropGaussian on the training renders and
-//! Binocular3DGS's opacity decay are regularisers of the step itself (all off in the base
-//! presets, see [`TrainConfig`]).
+//! The losses are [`Objective`]s ([`super::objective`]): the photometric loss always, then
+//! those [`super::objective::OBJECTIVES`] lists (the depth correlation loss of paper
+//! Eq. 13-14, Binocular3DGS's binocular consistency loss, the GSD prior). What acts on the
+//! parameters themselves (DropGaussian on the training renders, Binocular3DGS's opacity decay,
+//! densification and opacity resets) are [`Strategy`]s ([`super::strategy`]), called at fixed
+//! points of the step. Both lists follow the config (see [`TrainConfig`]).
 
 use super::adam::{exp_lr, Adam, LearningRates};
 use super::checkpoint::{Checkpoint, RunInfo};
 use super::config::TrainConfig;
-use super::densify::{self, DensifyConfig, DensifyReport};
 use super::finite::FiniteGuard;
-use super::gsd::Gsd;
 use super::log::LogRecord;
-use super::objective::{BySize, MonoMap, Objective, StepCtx, StepInfo};
-use super::objectives::{Binocular, DepthCorrelation, Photometric};
-use super::regularise::{DropDraw, Regularisers};
+use super::objective::{self, BySize, MonoMap, Objective, Setup, StepCtx, StepInfo};
+use super::objectives::Photometric;
+use super::regularise::Regularisers;
+use super::strategy::{self, HookCtx, Params, Strategy};
 use crate::gpu::Gpu;
 use crate::nn::abandon;
 use crate::prior::mono_depth::{self, MonoDepthMaps};
@@ -39,6 +39,8 @@ pub struct Trainer<'g> {
     photometric: Photometric,
     /// The other objectives, in the order they act.
     objectives: Vec<Box<dyn Objective>>,
+    /// What acts on the parameters, in the order it is called.
+    strategies: Vec<Box<dyn Strategy>>,
     /// A zero `v_depth` for steps where no objective has a depth gradient.
     zero_depth: BySize<Buffer>,
     reg: Regularisers,
@@ -51,8 +53,6 @@ pub struct Trainer<'g> {
     targets: HashMap<usize, Buffer>,
     /// Monocular depth of the train views ([`Trainer::set_mono_depth`]).
     mono: HashMap<usize, MonoMap>,
-    /// DropGaussian's opacity multiplier, `[≥ N]`, redrawn every step that drops.
-    drop_mult: Option<Buffer>,
     pub splats: GpuSplats,
     adam: Adam,
     grads: GpuGrads,
@@ -61,37 +61,11 @@ pub struct Trainer<'g> {
     pub step: u32,
     rng: Rng,
     queue: Vec<usize>,
-    /// What the last densification did (for progress output), taken by the caller.
-    pub last_densify: Option<(u32, DensifyReport)>,
     profiler: Profiler,
     /// The densification statistics before the step in flight, kept while a step may be
     /// abandoned ([`crate::nn::abandon`]); `stats_kept` says this step's copy is in it.
     stats_before: Option<Buffer>,
     stats_kept: bool,
-}
-
-/// The objectives after the photometric loss, in the order they act: depth correlation,
-/// binocular consistency, then (when on) the GSD prior, whose networks load here.
-fn objectives(
-    gpu: &Gpu,
-    scene: &Scene,
-    split: &Split,
-    cfg: &TrainConfig,
-) -> Result<Vec<Box<dyn Objective>>> {
-    let mut v: Vec<Box<dyn Objective>> = vec![
-        Box::new(DepthCorrelation::new(gpu, &cfg.depth)),
-        Box::new(Binocular::new(gpu, &cfg.binocular)),
-    ];
-    if cfg.gsd.enabled {
-        v.push(Box::new(Gsd::new(
-            gpu,
-            scene,
-            &split.train,
-            &cfg.gsd,
-            cfg.seed,
-        )?));
-    }
-    Ok(v)
 }
 
 /// Milliseconds per phase summed over steps, when enabled (each phase waits for the GPU).
@@ -203,11 +177,18 @@ impl<'g> Trainer<'g> {
         adam.beta1 = cfg.lr.adam_beta1;
         adam.beta2 = cfg.lr.adam_beta2;
         adam.eps = cfg.lr.adam_eps;
+        let objectives = objective::objectives(&Setup {
+            gpu,
+            scene: &scene,
+            split: &split,
+            cfg: &cfg,
+        })?;
         Ok(Trainer {
             gpu,
             rast: Rasterizer::new(gpu),
             photometric: Photometric::new(gpu, cfg.ssim_lambda),
-            objectives: objectives(gpu, &scene, &split, &cfg)?,
+            objectives,
+            strategies: strategy::strategies(&cfg),
             zero_depth: BySize::default(),
             reg: Regularisers::new(gpu),
             finite: FiniteGuard::new(gpu),
@@ -217,7 +198,6 @@ impl<'g> Trainer<'g> {
             extent,
             targets,
             mono: HashMap::new(),
-            drop_mult: None,
             splats,
             adam,
             grads,
@@ -225,7 +205,6 @@ impl<'g> Trainer<'g> {
             step,
             rng,
             queue,
-            last_densify: None,
             profiler: Profiler::default(),
             stats_before: None,
             stats_kept: false,
@@ -289,30 +268,52 @@ impl<'g> Trainer<'g> {
         Ok(())
     }
 
-    /// Draws this step's DropGaussian multiplier (p > 0) into `self.drop_mult`.
-    fn draw_drop_mask(&mut self, enc: &mut wgpu::CommandEncoder, it: u32, p: f32) {
-        let n = self.splats.n;
-        if self
-            .drop_mult
-            .as_ref()
-            .is_none_or(|b| b.size() < 4 * n as u64)
-        {
-            self.drop_mult = Some(self.gpu.buffer("drop_mult", 4 * n as u64));
-        }
-        let mult = self.drop_mult.as_ref().expect("allocated above");
-        let draw = DropDraw {
-            seed: self.cfg.seed,
-            step: it,
-            p,
-        };
-        self.reg.drop_mask(self.gpu, enc, mult, n, &draw);
+    /// The names of the objectives after the photometric loss, in the order they act.
+    pub fn objective_names(&self) -> Vec<&'static str> {
+        self.objectives.iter().map(|o| o.name()).collect()
     }
 
-    /// Binocular3DGS's decay acts after the optimiser step while 3DGS may densify.
-    fn opacity_decay_now(&self, it: u32) -> bool {
-        self.cfg.opacity_decay.factor < 1.0
-            && it > self.cfg.densify.from
-            && it < self.cfg.densify_until()
+    /// The names of the strategies, in the order they are called.
+    pub fn strategy_names(&self) -> Vec<&'static str> {
+        self.strategies.iter().map(|s| s.name()).collect()
+    }
+
+    /// Adds a strategy after the config's own (for experiments and tests; a run's own
+    /// strategies come from [`strategy::STRATEGIES`], so a resumed run has them again).
+    pub fn add_strategy(&mut self, s: Box<dyn Strategy>) {
+        self.strategies.push(s);
+    }
+
+    /// The strategies' lines for the progress output since the last call.
+    pub fn take_notes(&mut self) -> Vec<String> {
+        self.strategies
+            .iter_mut()
+            .filter_map(|s| s.take_note())
+            .collect()
+    }
+
+    /// Calls `hook` on every strategy in order, with the state it may change.
+    fn each_strategy(
+        &mut self,
+        it: u32,
+        mut hook: impl FnMut(&mut dyn Strategy, &HookCtx, &mut Params) -> Result<()>,
+    ) -> Result<()> {
+        let cx = HookCtx {
+            gpu: self.gpu,
+            kernels: &self.reg,
+            it,
+            extent: self.extent,
+        };
+        let mut p = Params {
+            splats: &mut self.splats,
+            adam: &mut self.adam,
+            stats: &mut self.stats,
+            grads: &mut self.grads,
+        };
+        for s in self.strategies.iter_mut() {
+            hook(s.as_mut(), &cx, &mut p)?;
+        }
+        Ok(())
     }
 
     /// The next train view: pops the epoch's queue, refilled by a seeded shuffle.
@@ -445,7 +446,6 @@ impl<'g> Trainer<'g> {
             ..Default::default()
         };
         let cam = self.scene.views[view].camera;
-        let drop_rate = self.cfg.drop.rate_at(it, self.cfg.iters);
         let info = StepInfo {
             it,
             view,
@@ -465,12 +465,10 @@ impl<'g> Trainer<'g> {
         }
         self.profiler.mark(self.gpu, "other");
         let gpu = self.gpu;
-        if drop_rate > 0.0 {
-            let mut enc = gpu.device.create_command_encoder(&Default::default());
-            self.draw_drop_mask(&mut enc, it, drop_rate);
-            gpu.queue.submit(Some(enc.finish()));
-        }
-        let mult = self.drop_mult.as_ref().filter(|_| drop_rate > 0.0);
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        self.each_strategy(it, |s, cx, p| s.before_render(cx, &mut enc, p))?;
+        gpu.queue.submit(Some(enc.finish()));
+        let mult = self.strategies.iter().find_map(|s| s.opacity_mult());
         let frame =
             self.rast
                 .forward_with_opacity_mult(gpu, &self.splats, &cam, &settings, mult)?;
@@ -528,11 +526,10 @@ impl<'g> Trainer<'g> {
         let mut enc = gpu.device.create_command_encoder(&Default::default());
         self.adam
             .step(gpu, &mut enc, &self.splats, &self.grads, &lr);
-        if self.opacity_decay_now(it) {
-            let f = self.cfg.opacity_decay.factor;
-            self.reg
-                .opacity_decay(gpu, &mut enc, &self.splats.opacities, self.splats.n, f);
-        }
+        self.each_strategy(it, |s, cx, p| {
+            s.after_optimiser(cx, &mut enc, p);
+            Ok(())
+        })?;
         gpu.queue.submit(Some(enc.finish()));
         self.profiler.mark(self.gpu, "adam");
         let loss = self.photometric.loss_buffer();
@@ -540,7 +537,9 @@ impl<'g> Trainer<'g> {
         self.profiler.mark(self.gpu, "finite_check");
         let mut record = if measure {
             let mut r = self.measure(it, view, &frame.img, &lr)?;
-            r.drop_rate = (drop_rate > 0.0).then_some(drop_rate);
+            for s in &self.strategies {
+                s.record(&mut r);
+            }
             for &i in &active {
                 self.objectives[i].record(gpu, &mut r);
             }
@@ -553,7 +552,7 @@ impl<'g> Trainer<'g> {
             (r.test_psnr, r.test_ssim) = (Some(p), Some(s));
         }
         self.profiler.mark(self.gpu, "measure");
-        self.density_control(it)?;
+        self.each_strategy(it, |s, cx, p| s.after_step(cx, p))?;
         self.profiler.mark(self.gpu, "densify");
         self.step = it;
         Ok(record)
@@ -579,56 +578,8 @@ impl<'g> Trainer<'g> {
             gaussians: self.splats.n,
             sh_degree: self.sh_degree(it),
             lr_means: lr.means,
-            elapsed_s: 0.0,
-            depth_loss: None,
-            binocular_loss: None,
-            drop_rate: None,
-            gsd: None,
-            test_psnr: None,
-            test_ssim: None,
+            ..Default::default()
         })
-    }
-    /// 3DGS's densify-and-prune and opacity reset schedule (after the optimiser step).
-    fn density_control(&mut self, it: u32) -> Result<()> {
-        let d = &self.cfg.densify;
-        if !d.enabled || it >= self.cfg.densify_until() {
-            return Ok(());
-        }
-        if it > d.from && it.is_multiple_of(d.interval) {
-            let past_reset = d.opacity_reset_interval > 0 && it > d.opacity_reset_interval;
-            let cfg = DensifyConfig {
-                max_screen_size: if past_reset { d.max_screen_size } else { None },
-                ..*d
-            };
-            // A seed per step keeps split sampling reproducible without extra state.
-            let seed = self.cfg.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-            let report = densify::densify_and_prune(
-                self.gpu,
-                &mut self.splats,
-                &mut self.adam,
-                &mut self.stats,
-                &cfg,
-                self.extent,
-                seed,
-            )
-            .with_context(|| format!("densification at step {it}"))?;
-            self.last_densify = Some((it, report));
-            self.grads = GpuGrads::new(self.gpu, &self.splats);
-        }
-        let white = self.cfg.background == [1.0; 3] && !self.cfg.random_background;
-        let reset_now = every(it, d.opacity_reset_interval) || (white && it == d.from);
-        if reset_now {
-            let mut enc = self.gpu.device.create_command_encoder(&Default::default());
-            densify::reset_opacity(
-                self.gpu,
-                &mut enc,
-                &self.splats,
-                &mut self.adam,
-                d.opacity_reset_value,
-            );
-            self.gpu.queue.submit(Some(enc.finish()));
-        }
-        Ok(())
     }
 
     /// The whole state as a checkpoint.
