@@ -19,8 +19,9 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
-/// Trains (the common flags plus `extra`) and evaluates the test views; their mean PSNR.
-fn train_and_eval(out: &Path, extra: &[&str]) -> f64 {
+/// Trains (the common flags plus `extra`) and evaluates; the mean PSNR of the test views and
+/// of the train views.
+fn train_and_eval(out: &Path, extra: &[&str]) -> (f64, f64) {
     let bin = env!("CARGO_BIN_EXE_gsd");
     let o = Command::new(bin)
         .args(["train", "--scene", "synthetic", "--views", VIEWS, "--quiet"])
@@ -31,13 +32,24 @@ fn train_and_eval(out: &Path, extra: &[&str]) -> f64 {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = Command::new(bin)
-        .args(["eval", "--run"])
-        .arg(out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    read_metrics(out).unwrap().psnr
+    let eval = |extra: &[&str]| {
+        let o = Command::new(bin)
+            .args(["eval", "--run"])
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    eval(&["--train-views"]);
+    let train: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics_train.json")).unwrap())
+            .unwrap();
+    eval(&[]);
+    (
+        read_metrics(out).unwrap().psnr,
+        train["psnr"].as_f64().unwrap(),
+    )
 }
 
 const VIEWS: &str = "2";
@@ -46,17 +58,25 @@ const ITERS: &str = "300";
 #[test]
 fn the_oracle_prior_improves_a_few_shot_scene_and_its_reverse_does_not() {
     let (none, oracle, reverse) = (tmp("none"), tmp("oracle"), tmp("reverse"));
-    let p_none = train_and_eval(&none, &[]);
+    let (p_none, t_none) = train_and_eval(&none, &[]);
     let gsd = ["--config", "synthetic_oracle", "--prior", "gsd"];
-    let p_oracle = train_and_eval(&oracle, &gsd);
+    let (p_oracle, t_oracle) = train_and_eval(&oracle, &gsd);
     let mut rev = gsd.to_vec();
     rev.extend(["--set", "gsd.update.reverse=true"]);
-    let p_reverse = train_and_eval(&reverse, &rev);
-    eprintln!("test PSNR: none {p_none:.3}, oracle {p_oracle:.3}, reversed {p_reverse:.3}");
+    let (p_reverse, _) = train_and_eval(&reverse, &rev);
+    eprintln!(
+        "test PSNR: none {p_none:.3}, oracle {p_oracle:.3}, reversed {p_reverse:.3}; \
+         train views: none {t_none:.3}, oracle {t_oracle:.3}"
+    );
     assert!(
         p_oracle >= p_none + 1.0,
         "the oracle prior gained {:.3} dB (at least 1 expected)",
         p_oracle - p_none
+    );
+    assert!(
+        t_oracle >= t_none - 0.5,
+        "the oracle prior cost the train views {:.3} dB",
+        t_none - t_oracle
     );
     assert!(
         p_reverse < p_none - 3.0,

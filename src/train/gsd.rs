@@ -202,8 +202,9 @@ struct Last {
     terms: gsd_step::GsdTerms,
     depth: Option<TrajectoryDepthLoss>,
     share: Option<Tensor>,
-    /// The means and SH gradients before and after the GSD backward (read at measured steps).
-    grads: GradSnapshot,
+    /// The means and SH gradients before and after the GSD backward (taken and read at
+    /// measured steps only).
+    grads: Option<GradSnapshot>,
 }
 
 /// Copies of the step's means and SH gradient buffers before the GSD backward, and the
@@ -499,7 +500,9 @@ impl Objective for Gsd {
 
     fn backward(&mut self, cx: &StepCtx, grads: &GpuGrads) -> Result<()> {
         let gpu = cx.gpu;
-        let (means_before, sh_before) = GradSnapshot::copy(gpu, grads, "before");
+        let before = cx
+            .measured
+            .then(|| GradSnapshot::copy(gpu, grads, "before"));
         self.condition(cx.scene, cx.seed)?;
         let depth_on = self.cfg.update.depth_guidance || self.cfg.depth_weight > 0.0;
         if depth_on {
@@ -558,20 +561,23 @@ impl Objective for Gsd {
         if let (true, Some(x0)) = (preview, out.x0_frames.as_ref()) {
             self.write_preview(cx.it, &traj, &frames, x0)?;
         }
-        let (means_after, sh_after) = GradSnapshot::copy(gpu, grads, "after");
-        self.last = Some(Last {
-            pair: self.pair,
-            terms: out.terms,
-            depth,
-            share: targets.map(|t| t.share),
-            grads: GradSnapshot {
+        let snapshot = before.map(|(means_before, sh_before)| {
+            let (means_after, sh_after) = GradSnapshot::copy(gpu, grads, "after");
+            GradSnapshot {
                 means_before,
                 sh_before,
                 means_after,
                 sh_after,
                 means_len: 3 * cx.splats.n as usize,
                 sh_len: 3 * cx.splats.coeffs() as usize * cx.splats.n as usize,
-            },
+            }
+        });
+        self.last = Some(Last {
+            pair: self.pair,
+            terms: out.terms,
+            depth,
+            share: targets.map(|t| t.share),
+            grads: snapshot,
         });
         Ok(())
     }
@@ -583,11 +589,13 @@ impl Objective for Gsd {
         let depth_loss = l.depth.as_ref().map(|d| d.read(gpu));
         r.loss += depth_loss.unwrap_or(0.0);
         let t = &l.terms;
-        let g = &l.grads;
-        let (grad_means_gsd, grad_means_rest) =
-            GradSnapshot::norms(gpu, &g.means_before, &g.means_after, g.means_len);
-        let (grad_sh_gsd, grad_sh_rest) =
-            GradSnapshot::norms(gpu, &g.sh_before, &g.sh_after, g.sh_len);
+        let ((grad_means_gsd, grad_means_rest), (grad_sh_gsd, grad_sh_rest)) = match &l.grads {
+            Some(g) => (
+                GradSnapshot::norms(gpu, &g.means_before, &g.means_after, g.means_len),
+                GradSnapshot::norms(gpu, &g.sh_before, &g.sh_after, g.sh_len),
+            ),
+            None => ((0.0, 0.0), (0.0, 0.0)),
+        };
         self.warn_if_intermittent_dominates(grad_means_gsd, grad_means_rest);
         r.gsd = Some(GsdLog {
             pair: [l.pair.0, l.pair.1],

@@ -51,6 +51,9 @@ pub struct StepCtx<'a> {
     pub scene: &'a Scene,
     pub split: &'a Split,
     pub it: u32,
+    /// The step's record is read back ([`Objective::record`] follows): what only the log
+    /// needs may be skipped on other steps.
+    pub measured: bool,
     pub seed: u64,
     pub extent: f32,
     /// The train view, its camera and its target image (`[H*W*4]` RGBA).

@@ -482,6 +482,7 @@ impl<'g> Trainer<'g> {
             scene: &self.scene,
             split: &self.split,
             it,
+            measured: measure,
             seed: self.cfg.seed,
             extent: self.extent,
             view,
