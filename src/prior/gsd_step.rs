@@ -49,9 +49,10 @@ pub enum Semantic {
 #[serde(default, deny_unknown_fields)]
 pub struct GsdSettings {
     /// λ_GSD of Eq. 15 (the paper gives no value): 1e-3, from the oracle sweep
-    /// (docs/gsd_oracle.md: +0.9 dB with a perfect prior, train views within 0.1 dB with an
-    /// imperfect one; 1e-2 costs them 0.6–1.2 dB). The log's ratio of the GSD and the other
-    /// gradients on the means is the check for another prior's latent scale.
+    /// (docs/gsd_oracle.md: the largest test-view gain with a perfect and an imperfect prior,
+    /// the train views unharmed; 1e-2 and 1e-1 gain less and cost them). The log's ratio of
+    /// the GSD and the other gradients on the means is the check for another prior's latent
+    /// scale.
     pub weight: f64,
     /// ω(t) of Eq. 6–7: 1 − ᾱ_t, DreamFusion's SDS weighting (the paper does not say).
     pub omega: Omega,

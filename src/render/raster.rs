@@ -95,8 +95,8 @@ pub fn supported_pixels_per_thread(info: &GpuInfo) -> Vec<u32> {
 /// `subgroup_min..=subgroup_max` must work): GPUs run one pixel per thread (64 threads a
 /// tile); CPU adapters, where a subgroup is one SIMD vector and each shuffle and reduction
 /// is costly, as many pixels per thread as let one subgroup cover the tile (8 with
-/// lavapipe's 8 lanes: 1.4× faster training steps than 4 at 57K Gaussians on fern; at most
-/// 8). Without subgroups, or where no pixels-per-thread fits, the portable kernel.
+/// lavapipe's 8 lanes, at most 8: fewer shuffles per pixel; `GSD_PPT` forces another, e.g.
+/// to compare them with `cargo bench --bench train`). Without subgroups, or where no pixels-per-thread fits, the portable kernel.
 /// `requested` is an explicit pixels-per-thread and where it came from (`GSD_PPT`): one the
 /// adapter cannot run is an error, never a wrong image.
 pub fn raster_kernel(info: &GpuInfo, requested: Option<(u32, &str)>) -> Result<RasterKernel> {
