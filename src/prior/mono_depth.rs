@@ -289,18 +289,7 @@ pub struct MonoMap {
 impl MonoMap {
     /// Uploads a `w`×`h` map (finite values; errors name the pixel).
     pub fn upload(gpu: &Gpu, map: &[f32], (w, h): (u32, u32), inverse: bool) -> Result<MonoMap> {
-        ensure!(
-            w > 0 && h > 0 && map.len() == w as usize * h as usize,
-            "monocular depth map: {} values for a {w}x{h} image",
-            map.len()
-        );
-        if let Some(i) = map.iter().position(|v| !v.is_finite()) {
-            bail!(
-                "monocular depth map: non-finite value at pixel ({}, {})",
-                i % w as usize,
-                i / w as usize
-            );
-        }
+        check_map(map, w, h)?;
         Ok(MonoMap {
             map: gpu.buffer_from("mono_depth", map),
             mask: valid_mask(map).map(|m| gpu.buffer_from("mono_mask", &m)),
@@ -319,22 +308,12 @@ impl MonoMap {
         (w, h): (u32, u32),
         inverse: bool,
     ) -> Result<MonoMap> {
-        ensure!(
-            map_w > 0 && map_h > 0 && map.len() == map_w as usize * map_h as usize,
-            "monocular depth map: {} values for a {map_w}x{map_h} image",
-            map.len()
-        );
+        // checked before resizing, which would spread a non-finite value
+        check_map(map, map_w, map_h)?;
         ensure!(
             w > 0 && h > 0,
             "monocular depth map: empty target size {w}x{h}"
         );
-        if let Some(i) = map.iter().position(|v| !v.is_finite()) {
-            bail!(
-                "monocular depth map: non-finite value at pixel ({}, {})",
-                i % map_w as usize,
-                i / map_w as usize
-            );
-        }
         MonoMap::upload(
             gpu,
             &resize_bilinear(map, map_w, map_h, w, h),
@@ -342,4 +321,21 @@ impl MonoMap {
             inverse,
         )
     }
+}
+
+/// A `w`×`h` map has `w·h` finite values (errors name the first bad pixel).
+fn check_map(map: &[f32], w: u32, h: u32) -> Result<()> {
+    ensure!(
+        w > 0 && h > 0 && map.len() == w as usize * h as usize,
+        "monocular depth map: {} values for a {w}x{h} image",
+        map.len()
+    );
+    if let Some(i) = map.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "monocular depth map: non-finite value at pixel ({}, {})",
+            i % w as usize,
+            i / w as usize
+        );
+    }
+    Ok(())
 }
