@@ -9,7 +9,7 @@
 
 mod common;
 
-use gsd::eval::metrics::read_metrics;
+use gsd::eval::metrics::{read_metrics, Metrics};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -42,14 +42,11 @@ fn train_and_eval(out: &Path, extra: &[&str]) -> (f64, f64) {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
     eval(&["--train-views"]);
-    let train: serde_json::Value =
+    let train: Metrics =
         serde_json::from_str(&std::fs::read_to_string(out.join("metrics_train.json")).unwrap())
             .unwrap();
     eval(&[]);
-    (
-        read_metrics(out).unwrap().psnr,
-        train["psnr"].as_f64().unwrap(),
-    )
+    (read_metrics(out).unwrap().psnr, train.psnr)
 }
 
 const VIEWS: &str = "2";

@@ -621,3 +621,72 @@ impl Objective for Gsd {
         Gsd::set_run_dir(self, dir);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::intermittent_prior_dominates;
+
+    /// Adam (β 0.9, 0.999) on one coordinate: a photometric gradient 1 every step and a prior
+    /// gradient of size `r` (random sign, so momentum carries none of it on average) every
+    /// `k`-th step. Returns how much smaller the photometric part of a step is than without
+    /// the prior, over the steps between prior steps (all steps for k = 1), after a warm-up.
+    fn photometric_shrink(r: f64, k: usize) -> f64 {
+        let (b1, b2) = (0.9f64, 0.999f64);
+        let (mut m_photo, mut v, mut v_alone) = (0.0, 0.0, 0.0);
+        let (mut with, mut without, mut n) = (0.0, 0.0, 0);
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        for step in 1..=20_000usize {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            let prior = if step % k == 0 {
+                r * if seed & 1 == 0 { 1.0 } else { -1.0 }
+            } else {
+                0.0
+            };
+            let g = 1.0 + prior;
+            m_photo = b1 * m_photo + (1.0 - b1);
+            v = b2 * v + (1.0 - b2) * g * g;
+            v_alone = b2 * v_alone + (1.0 - b2);
+            if step > 10_000 && (k == 1 || step % k != 0) {
+                with += m_photo / v.sqrt();
+                without += m_photo / v_alone.sqrt();
+                n += 1;
+            }
+        }
+        assert!(n > 0);
+        without / with
+    }
+
+    /// The warning's threshold and its printed factor against a simulated Adam: the factor is
+    /// √(1 + r²/k) and the warning fires where it exceeds √2 (the prior's share of Adam's
+    /// second moment outweighs the photometric one's).
+    #[test]
+    fn the_intermittent_prior_warning_matches_adams_shrink() {
+        for (r, k) in [
+            (0.5, 1),
+            (1.0, 2),
+            (2.0, 2),
+            (2.5, 10),
+            (3.0, 4),
+            (20.0, 10),
+            (1.0, 10),
+        ] {
+            let shrink = photometric_shrink(r, k);
+            let predicted = (1.0 + r * r / k as f64).sqrt();
+            assert!(
+                (shrink / predicted - 1.0).abs() < 0.05,
+                "r {r} every {k}: Adam shrinks {shrink:.3}, the warning says {predicted:.3}"
+            );
+            if k > 1 {
+                assert_eq!(
+                    intermittent_prior_dominates(r as f32, k as u32),
+                    shrink > 2f64.sqrt() * 1.001,
+                    "r {r} every {k}: shrink {shrink:.3}"
+                );
+            }
+        }
+        // every step is the paper's loss, never warned about
+        assert!(!intermittent_prior_dominates(30.0, 1));
+    }
+}
