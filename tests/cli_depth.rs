@@ -19,7 +19,7 @@ fn depth_maps_load_as_mono_depth() {
     let _ = std::fs::remove_dir_all(&base);
     let (images, maps, run) = (base.join("images"), base.join("maps"), base.join("run"));
     std::fs::create_dir_all(&images).unwrap();
-    let scene = gsd::scene::synthetic::load(0).unwrap();
+    let scene = gsd::scene::synthetic::load(0, None).unwrap();
     let views = [0usize, 1, 2];
     let mut paths = vec![];
     for &v in &views {

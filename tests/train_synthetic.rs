@@ -30,6 +30,48 @@ fn synthetic_scene_is_deterministic_and_complete() {
     assert!(scene::camera_extent(&a, &split.train) > 0.1);
 }
 
+/// PSNR of `a` against `b` (both in [0, 1]).
+fn psnr(a: &[f32], b: &[f32]) -> f64 {
+    let mse = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        / a.len() as f64;
+    -10.0 * mse.log10()
+}
+
+#[test]
+fn a_lower_resolution_is_the_same_scene_smaller() {
+    let gpu = common::gpu();
+    let full = synthetic::build(&gpu, 0).unwrap();
+    let half = synthetic::build_at(&gpu, 0, 2).unwrap();
+    let (w, h) = (128usize, 96usize);
+    for (f, v) in full.views.iter().zip(&half.views).step_by(5) {
+        assert_eq!((v.camera.width, v.camera.height), (128, 96));
+        // a 2×2 box filter of the full-size image: intrinsics scaled with the size keep
+        // every edge in place: ~39 dB; half a pixel off in cx gives ~31
+        let mut down = vec![0f32; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                for c in 0..3 {
+                    let at =
+                        |dy: usize, dx: usize| f.image[((2 * y + dy) * 2 * w + 2 * x + dx) * 3 + c];
+                    down[(y * w + x) * 3 + c] = 0.25 * (at(0, 0) + at(0, 1) + at(1, 0) + at(1, 1));
+                }
+            }
+        }
+        let p = psnr(&v.image, &down);
+        assert!(
+            p > 35.0,
+            "view {}: {p:.1} dB against the downsampled full size",
+            v.id
+        );
+    }
+    let e = format!("{:#}", synthetic::build_at(&gpu, 0, 3).unwrap_err());
+    assert!(e.contains("synthetic") && e.contains("resolution 3"), "{e}");
+}
+
 #[test]
 fn ground_truth_depth_is_within_bounds() {
     let gpu = common::gpu();

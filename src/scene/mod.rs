@@ -142,7 +142,7 @@ impl Scene {
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoadOptions {
     /// Downsampling factor (LLFF/Mip-NeRF360: images_N); `None` = the
-    /// format's few-shot default (LLFF 8, COLMAP 4, DTU 4, Blender 2).
+    /// format's few-shot default (LLFF 8, COLMAP 4, DTU 4, Blender 2, synthetic 1).
     pub resolution: Option<u32>,
     /// Background that RGBA images are composited on.
     pub background: [f32; 3],
@@ -163,7 +163,7 @@ impl Default for LoadOptions {
 /// Loads a scene by bare name (under the data root) or by path.
 pub fn load_scene(name_or_path: &str, opts: &LoadOptions) -> Result<Scene> {
     if is_synthetic_name(name_or_path) || opts.format == Some(SceneFormat::Synthetic) {
-        return synthetic::load(synthetic_seed(name_or_path)?);
+        return synthetic::load(synthetic_seed(name_or_path)?, opts.resolution);
     }
     let dir = resolve_scene_dir(name_or_path)?;
     let format = match opts.format {
@@ -175,7 +175,7 @@ pub fn load_scene(name_or_path: &str, opts: &LoadOptions) -> Result<Scene> {
         SceneFormat::Colmap => colmap_scene::load(&dir, opts.resolution.unwrap_or(4))?,
         SceneFormat::Dtu => dtu::load(&dir, opts.resolution.unwrap_or(4))?,
         SceneFormat::Blender => blender::load(&dir, opts.resolution.unwrap_or(2), opts.background)?,
-        SceneFormat::Synthetic => synthetic::load(0)?,
+        SceneFormat::Synthetic => synthetic::load(0, opts.resolution)?,
     };
     if scene.name.is_empty() {
         scene.name = scene_name(&dir);

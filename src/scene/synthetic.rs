@@ -31,19 +31,35 @@ pub const BACKDROP_GAUSSIANS: usize = 48 * 36;
 
 /// The rig's cameras, row by row (left to right, top to bottom).
 pub fn cameras() -> Vec<Camera> {
-    let f = 0.5 * WIDTH as f32 / 32f32.to_radians().tan();
+    rig(WIDTH, HEIGHT)
+}
+
+/// The rig's cameras at 1/`resolution` of [`WIDTH`] × [`HEIGHT`]; an error names the factors
+/// that divide both.
+pub fn cameras_at(resolution: u32) -> Result<Vec<Camera>> {
+    if resolution == 0 || !WIDTH.is_multiple_of(resolution) || !HEIGHT.is_multiple_of(resolution) {
+        anyhow::bail!(
+            "scene synthetic: resolution {resolution} must divide its {WIDTH}×{HEIGHT} images \
+             (1, 2, 4, 8, 16, 32 or 64)"
+        );
+    }
+    Ok(rig(WIDTH / resolution, HEIGHT / resolution))
+}
+
+fn rig(width: u32, height: u32) -> Vec<Camera> {
+    let f = 0.5 * width as f32 / 32f32.to_radians().tan();
     let mut cams = Vec::with_capacity(COLS * ROWS);
     for r in 0..ROWS {
         for c in 0..COLS {
             let x = -0.5 + c as f32 / (COLS - 1) as f32;
             let y = -0.3 + 0.6 * r as f32 / (ROWS - 1) as f32;
             let mut cam = look_at([x, y, 0.0], TARGET, [0.0, 1.0, 0.0]);
-            cam.width = WIDTH;
-            cam.height = HEIGHT;
+            cam.width = width;
+            cam.height = height;
             cam.fx = f;
             cam.fy = f;
-            cam.cx = 0.5 * WIDTH as f32;
-            cam.cy = 0.5 * HEIGHT as f32;
+            cam.cx = 0.5 * width as f32;
+            cam.cy = 0.5 * height as f32;
             cams.push(cam);
         }
     }
@@ -202,9 +218,16 @@ fn ring(s: &mut Splats, rng: &mut Rng, c: [f32; 3], big: f32, small: f32) {
 /// Builds the scene on `gpu`: renders every rig view of the ground truth; the scene's points
 /// are a noisy subsample (every 3rd Gaussian, σ = 0.03) of the ground-truth means.
 pub fn build(gpu: &Gpu, seed: u64) -> Result<Scene> {
+    build_at(gpu, seed, 1)
+}
+
+/// [`build`] at 1/`resolution` of the full size (`resolution` in the config): the ground
+/// truth rendered at that size (a procedural scene has no larger image to downsample).
+pub fn build_at(gpu: &Gpu, seed: u64, resolution: u32) -> Result<Scene> {
     let gt = ground_truth(seed);
-    let images = render_rig(gpu, &gt).context("rendering the synthetic ground truth")?;
-    let views = cameras()
+    let cams = cameras_at(resolution)?;
+    let images = render_cameras(gpu, &gt, &cams).context("rendering the synthetic ground truth")?;
+    let views = cams
         .into_iter()
         .zip(images)
         .enumerate()
@@ -226,14 +249,17 @@ pub fn build(gpu: &Gpu, seed: u64) -> Result<Scene> {
 /// RGB renders (row-major, H·W·3) of `splats` from every rig camera, as the ground truth is
 /// rendered (SH degree 0, black background).
 pub fn render_rig(gpu: &Gpu, splats: &Splats) -> Result<Vec<Vec<f32>>> {
+    render_cameras(gpu, splats, &cameras())
+}
+
+fn render_cameras(gpu: &Gpu, splats: &Splats, cams: &[Camera]) -> Result<Vec<Vec<f32>>> {
     let rast = Rasterizer::new(gpu);
     let gs = GpuSplats::upload(gpu, splats)?;
     let settings = RenderSettings {
         sh_degree: 0,
         ..Default::default()
     };
-    cameras()
-        .iter()
+    cams.iter()
         .map(|cam| {
             let frame = rast.forward(gpu, &gs, cam, &settings)?;
             let px = (cam.width * cam.height) as usize;
@@ -279,8 +305,9 @@ pub fn render_depth(gpu: &Gpu, seed: u64, cam: &Camera) -> Result<Vec<f32>> {
         .collect())
 }
 
-/// `gsd ... --scene synthetic` without a GPU at hand: opens one (GSD_ADAPTER honoured).
-pub fn load(seed: u64) -> Result<Scene> {
+/// `gsd ... --scene synthetic` without a GPU at hand: opens one (GSD_ADAPTER honoured);
+/// `resolution` as in [`build_at`] (`None`: full size).
+pub fn load(seed: u64, resolution: Option<u32>) -> Result<Scene> {
     let gpu = Gpu::new(None)?;
-    build(&gpu, seed)
+    build_at(&gpu, seed, resolution.unwrap_or(1))
 }

@@ -13,7 +13,11 @@ use std::path::{Path, PathBuf};
 /// Loads the scene of a run with the config's resolution and background.
 pub fn load_scene(gpu: &Gpu, run: &RunInfo, cfg: &TrainConfig) -> Result<Scene> {
     if scene::is_synthetic_name(&run.scene) {
-        return scene::synthetic::build(gpu, scene::synthetic_seed(&run.scene)?);
+        return scene::synthetic::build_at(
+            gpu,
+            scene::synthetic_seed(&run.scene)?,
+            cfg.resolution.unwrap_or(1),
+        );
     }
     let opts = LoadOptions {
         resolution: cfg.resolution,
