@@ -22,9 +22,11 @@ use gsd::nets::svd_vae::AutoencoderKLTemporalDecoder;
 use gsd::nets::{ClipVisionModel, DptForDepthEstimation, ViTModel, Weights};
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::backend::GsdNets;
+use gsd::prior::gsd::{GsdSettings, Semantic};
 use gsd::prior::gsd_render::{prior_size_in, trajectory_cameras, GsdRender, TrajectoryDepthConfig};
-use gsd::prior::gsd_step::{self, GsdSettings, Semantic, StepInputs};
+use gsd::prior::gsd_step::{self, StepInputs};
 use gsd::prior::mono_depth::MonoMap;
+use gsd::prior::video::VideoSettings;
 use gsd::render::demo::random_scene;
 use gsd::render::raster::{GpuGrads, GpuSplats, Rasterizer};
 use gsd::render::RenderSettings;
@@ -311,6 +313,7 @@ fn grad_bytes(ctx: &Ctx, shape: &[usize], net: impl Fn(&Tensor) -> Tensor) -> u6
 /// activation is linear in them: attention is fused, so no buffer grows with tokens²).
 fn full_size_plan(ctx: &Ctx, measure: bool) {
     let s = GsdSettings::default();
+    let v = VideoSettings::default();
     let f = 14usize;
     let (w, h) = prior_size_in(504, 378, GsdConfig::default().long_side, 64);
     let (w, h) = (w as usize, h as usize);
@@ -424,24 +427,24 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
     let vae = AutoencoderKLTemporalDecoder::new(ctx, &vae_c, &rw(12)).unwrap();
     let enc_at = |side: usize| {
         let bytes = grad_bytes(ctx, &[1, 3, side, side], |x| {
-            vae.encode_checkpointed(ctx, x, s.encode_chunk)
+            vae.encode_checkpointed(ctx, x, v.encode_chunk)
                 .unwrap()
                 .mean
         });
         (side * side, bytes)
     };
     let enc_pts = [enc_at(32), enc_at(64)];
-    let enc_plan = extrapolate(enc_pts, s.encode_chunk.min(f) * h * w);
+    let enc_plan = extrapolate(enc_pts, v.encode_chunk.min(f) * h * w);
     // temporal decoder with its latent gradient: 2 frames of 4×4 and 8×8 latents
     let dec_at = |side: usize| {
         let bytes = grad_bytes(ctx, &[2, 4, side, side], |z| {
-            vae.decode_chunked_checkpointed(ctx, z, s.decode_chunk)
+            vae.decode_chunked_checkpointed(ctx, z, v.decode_chunk)
                 .unwrap()
         });
         (2 * 64 * side * side, bytes)
     };
     let dec_pts = [dec_at(4), dec_at(8)];
-    let dec_plan = extrapolate(dec_pts, s.decode_chunk.min(f) * h * w);
+    let dec_plan = extrapolate(dec_pts, v.decode_chunk.min(f) * h * w);
     let by_chunk: Vec<String> = [14, 8, 7, 4, 2, 1]
         .iter()
         .map(|&c| format!("{c}: {}", mib(extrapolate(dec_pts, c * h * w))))
@@ -497,7 +500,7 @@ fn full_size_plan(ctx: &Ctx, measure: bool) {
         mib(weight_total),
         list.join(", "),
         mib(dec_plan),
-        s.decode_chunk,
+        v.decode_chunk,
         mib(dpt_plan),
         mib(dino_plan),
         if peak <= 24 << 30 { "yes" } else { "no" }

@@ -7,7 +7,7 @@ mod common;
 
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::ddim::{ddim_step, inversion_levels, invert, x0_estimate, Levels};
-use gsd::prior::gsd::{gsd_update, sample_level, GuidanceForm, Omega, UpdateSettings};
+use gsd::prior::gsd::{gsd_update, sample_level, GsdSettings, GuidanceForm, Omega};
 use gsd::prior::guidance::GuidancePath;
 use gsd::rng::Rng;
 
@@ -170,14 +170,15 @@ fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
             .unwrap()
     };
     let (z0, n, wt) = (up(&z), up(&noise), up(&w));
-    let s = UpdateSettings {
+    let s = GsdSettings {
         weight: 0.7,
         omega: Omega::OneMinusAlphaBar,
         tau: 40,
         inversion_steps: 3,
         rho: 0.05,
-        path: GuidancePath::Decoder,
-        form: GuidanceForm::Literal,
+        guidance_path: GuidancePath::Decoder,
+        guidance_form: GuidanceForm::Literal,
+        ..GsdSettings::default()
     };
     let t = 420;
     let l = Levels {
@@ -228,7 +229,7 @@ fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
     // F = ε̂ − γ·ρ·2·w·x̂₀/√ᾱ at both levels
     let energy = |x0: &Tensor| ctx.sum_all(&ctx.mul(&wt, &ctx.square(x0)?)?);
     // the guided update in settings `s` and its count of predictions
-    let guided_update = |s: &UpdateSettings| {
+    let guided_update = |s: &GsdSettings| {
         let mut calls = 0;
         let u = gsd_update(
             &ctx,
@@ -282,8 +283,8 @@ fn gsd_update_is_eq6_without_guidance_and_eq7_with_it() {
     );
 
     // the target form: F_t = ε̂_t + γ·ρ·2·w·x̂₀/√ᾱ, F_{t−τ} = ε̂_{t−τ} unguided
-    let s = UpdateSettings {
-        form: GuidanceForm::Target,
+    let s = GsdSettings {
+        guidance_form: GuidanceForm::Target,
         ..s
     };
     let (u, calls) = guided_update(&s);

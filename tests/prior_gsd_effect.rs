@@ -15,11 +15,9 @@ mod common;
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::backend::GsdNets;
 use gsd::prior::ddim::{invert, x0_estimate, Levels};
-use gsd::prior::gsd::{gsd_update, guided_prediction, GuidanceForm, Omega, UpdateSettings};
+use gsd::prior::gsd::{gsd_update, guided_prediction, GsdSettings, GuidanceForm, Omega, Semantic};
 use gsd::prior::gsd_render::{trajectory_cameras, GsdRender, TrajectoryDepthConfig};
-use gsd::prior::gsd_step::{
-    condition, encode_latents, guidance_energy, predict_eps, Calls, GsdSettings, Semantic,
-};
+use gsd::prior::gsd_step::{condition, encode_latents, guidance_energy, predict_eps, Calls};
 use gsd::prior::guidance::{depth_guidance_distance, pearson_distance, GuidancePath};
 use gsd::prior::mono_depth::MonoMap;
 use gsd::prior::oracle::{closed_form_eps, posterior_eps};
@@ -148,15 +146,16 @@ fn depth_guidance_energy_is_lowest_at_the_true_geometry() {
     assert!(wrong >= 1.5, "{wrong}");
 }
 
-fn oracle_settings(steps: usize) -> UpdateSettings {
-    UpdateSettings {
+fn oracle_settings(steps: usize) -> GsdSettings {
+    GsdSettings {
         weight: 1.0,
         omega: Omega::One,
         tau: 50,
         inversion_steps: steps,
         rho: 0.0,
-        path: GuidancePath::Decoder,
-        form: GuidanceForm::Target,
+        guidance_path: GuidancePath::Decoder,
+        guidance_form: GuidanceForm::Target,
+        ..GsdSettings::default()
     }
 }
 
@@ -305,7 +304,7 @@ fn correction(term: Term) {
     };
     let z0 = {
         let _ng = ctx.no_grad();
-        encode_latents(&ctx, &nets, &s, &frames).unwrap()
+        encode_latents(&ctx, &nets, &frames).unwrap()
     };
     let t = 300;
     let ab = nets.video.alphas_cumprod()[t] as f64;
@@ -313,14 +312,15 @@ fn correction(term: Term) {
     let x_t = gsd::prior::ddim::lincomb(&ctx, ab.sqrt(), &z0, (1.0 - ab).sqrt(), &n).unwrap();
     let mut eps_of = |x: &Tensor| predict_eps(&ctx, &nets, &cond.video, x, t, &calls);
     // ρ for a step of 1 % of x̂₀ (the shift of x̂₀ is ρ·∇_{x_t}D)
-    let probe = UpdateSettings {
+    let probe = GsdSettings {
         weight: 1.0,
         omega: Omega::One,
         tau: 50,
         inversion_steps: 3,
         rho: 1.0,
-        path: GuidancePath::Decoder,
-        form: GuidanceForm::Target,
+        guidance_path: GuidancePath::Decoder,
+        guidance_form: GuidanceForm::Target,
+        ..GsdSettings::default()
     };
     let (f1, eps, e0) = guided_prediction(&ctx, &probe, &x_t, ab, &mut eps_of, &mut |x0| {
         Ok(energy_of(x0))
@@ -336,7 +336,11 @@ fn correction(term: Term) {
     let base = e_of(&x0_eps);
     assert!((base - e0 as f64).abs() < 1e-4 * base.abs().max(1e-3));
     let mut energy_after = |form: GuidanceForm| -> f64 {
-        let s = UpdateSettings { rho, form, ..probe };
+        let s = GsdSettings {
+            rho,
+            guidance_form: form,
+            ..probe.clone()
+        };
         let (f, _, _) =
             guided_prediction(&ctx, &s, &x_t, ab, &mut eps_of, &mut |x0| Ok(energy_of(x0)))
                 .unwrap();
@@ -383,7 +387,7 @@ fn oracle_step_is_zero_at_the_truth_and_points_to_it() {
         reference: "synthetic".into(),
         ..OracleConfig::default()
     };
-    let nets = GsdNets::oracle(&ctx, 3, &oracle).unwrap();
+    let nets = GsdNets::oracle(&ctx, 3, &oracle, &synthetic::ground_truth(0)).unwrap();
     let s = GsdSettings {
         semantic: Semantic::Off,
         depth_guidance: false,

@@ -589,11 +589,10 @@ fn backward_matches_finite_differences_of_the_frames() {
 #[test]
 fn latent_gradient_reaches_the_gaussians_as_finite_differences_say() {
     use gsd::prior::backend::GsdNets;
-    use gsd::prior::gsd_step::{encode_latents, GsdSettings};
+    use gsd::prior::gsd_step::encode_latents;
     let ctx = common::ctx();
     let gpu = &*ctx.gpu;
     let nets = GsdNets::tiny(&ctx, 3).unwrap();
-    let settings = GsdSettings::default();
     let n = 24;
     let (s, vj, vk) = scene(6, n);
     let cams = trajectory_cameras(&vj, &vk, FRAMES, 2, (32, 16)).unwrap();
@@ -605,7 +604,7 @@ fn latent_gradient_reaches_the_gaussians_as_finite_differences_say() {
         let r = g.render(gpu, &rast, &gs, &cams, &rs).unwrap();
         let frames = g.frames_tensor(&ctx, &r).unwrap();
         let frames = if track { frames.with_grad() } else { frames };
-        let z = encode_latents(&ctx, &nets, &settings, &frames).unwrap();
+        let z = encode_latents(&ctx, &nets, &frames).unwrap();
         (gs, r, frames, z)
     };
     let _rec = ctx.enable_grad();

@@ -9,10 +9,10 @@ mod common;
 use gsd::nn::{Ctx, Tensor};
 use gsd::prior::backend::GsdNets;
 use gsd::prior::ddim::{invert, x0_estimate, Levels};
-use gsd::prior::gsd::{GuidanceForm, Omega};
+use gsd::prior::gsd::{GsdSettings, GuidanceForm, Omega, Semantic};
 use gsd::prior::gsd_step::{
     condition, dpt_depth, encode_latents, gsd_step, guidance_energy, predict_eps, Calls,
-    GsdCondition, GsdSettings, Semantic, StepInputs,
+    GsdCondition, StepInputs,
 };
 use gsd::prior::guidance::{guidance_gradient, GuidancePath};
 use gsd::prior::svd::SvdCondition;
@@ -66,7 +66,12 @@ struct Scene {
 
 fn scene() -> Scene {
     let ctx = common::ctx();
-    let nets = GsdNets::tiny(&ctx, 5).unwrap();
+    let mut nets = GsdNets::tiny(&ctx, 5).unwrap();
+    // all F frames decoded jointly, so that every latent reaches frame s's DINO energy
+    // (with pairs, half of a random direction does not, and the finite difference of the
+    // smaller derivative drowns in f32 rounding); the chunked decode's gradient is checked
+    // against torch in tests/nets_svd_vae.rs
+    nets.video_settings.decode_chunk = F;
     let frames = rand_t(&ctx, &[F, 3, H, W], 1, 0.15, 0.85);
     let y_j = rand_t(&ctx, &[1, 3, H, W], 2, 0.1, 0.9);
     let y_k = rand_t(&ctx, &[1, 3, H, W], 3, 0.1, 0.9);
@@ -192,7 +197,7 @@ fn unguided_step_is_eq6_in_float64() {
     .unwrap();
     let z0 = {
         let _ng = ctx.no_grad();
-        encode_latents(ctx, &sc.nets, &s, &sc.frames).unwrap()
+        encode_latents(ctx, &sc.nets, &sc.frames).unwrap()
     };
     let shape = z0.shape().to_vec();
     let (_, x_t, e_prev) = invert_f64(
@@ -255,7 +260,7 @@ fn inversion_on_the_tiny_unet_is_eq4_in_float64() {
     let cond = sc.cond(&s);
     let z0 = {
         let _ng = ctx.no_grad();
-        encode_latents(ctx, &sc.nets, &s, &sc.frames).unwrap()
+        encode_latents(ctx, &sc.nets, &sc.frames).unwrap()
     };
     let shape = z0.shape().to_vec();
     let ab = &sc.nets.video.alphas_cumprod();
@@ -297,11 +302,6 @@ fn guided() -> GsdSettings {
         inversion_steps: 1,
         tau: 40,
         t_min: 50,
-        // all F frames decoded jointly, so that every latent reaches frame s's DINO energy
-        // (with pairs, half of a random direction does not, and the finite difference of
-        // the smaller derivative drowns in f32 rounding); the chunked decode's gradient is
-        // checked against torch in tests/nets_svd_vae.rs
-        decode_chunk: F,
         ..GsdSettings::default()
     }
 }
@@ -561,7 +561,7 @@ fn frames_gradient_is_the_encoder_vjp_of_the_latent_gradient() {
             .zip(&delta)
             .map(|(x, d)| x + sign * h * d)
             .collect();
-        let z = encode_latents(ctx, &sc.nets, &s, &upload(ctx, &v, &[F, 3, H, W])).unwrap();
+        let z = encode_latents(ctx, &sc.nets, &upload(ctx, &v, &[F, 3, H, W])).unwrap();
         dot(&host(ctx, &z), &g)
     };
     // Richardson extrapolation of two central differences cancels their h² error (the tiny
@@ -650,13 +650,11 @@ fn bad_inputs_are_refused_before_any_network_runs() {
 
 #[test]
 fn classifier_free_guidance_mixes_the_unconditional_prediction_per_frame() {
-    let sc = scene();
+    let mut sc = scene();
+    sc.nets.video_settings.min_guidance_scale = 1.5;
+    sc.nets.video_settings.max_guidance_scale = 3.0;
     let ctx = &sc.ctx;
-    let s = GsdSettings {
-        min_guidance_scale: 1.5,
-        max_guidance_scale: 3.0,
-        ..unguided()
-    };
+    let s = unguided();
     let gcond = sc.cond(&s);
     let cond: &SvdCondition = gcond.video.get("svd").unwrap();
     assert_eq!(cond.image_embeddings.shape()[0], 2, "CFG doubles the batch");

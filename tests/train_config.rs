@@ -292,6 +292,25 @@ fn set_overrides_single_values() {
 }
 
 #[test]
+fn configs_written_before_gsd_video_still_load() {
+    // run folders and checkpoints from before SVD's conditioning left `gsd.update`
+    let old = r#"{"gsd": {"enabled": true, "update": {"weight": 0.01, "fps": 9, "decode_chunk": 3},
+                          "video": {"decode_chunk": 5}}}"#;
+    let c = TrainConfig::from_json(old).unwrap();
+    assert_eq!(c.gsd.update.weight, 0.01);
+    assert_eq!(c.gsd.video.fps, 9);
+    assert_eq!(
+        c.gsd.video.decode_chunk, 5,
+        "a value in the new section wins"
+    );
+    let e = format!(
+        "{:#}",
+        TrainConfig::default().set("gsd.update.fps=8").unwrap_err()
+    );
+    assert!(e.contains("is now \"gsd.video.fps\""), "{e}");
+}
+
+#[test]
 fn choices_are_named_and_misspellings_list_the_valid_ones() {
     let mut c = TrainConfig::default();
     c.set("init=sfm-train").unwrap();
@@ -487,13 +506,13 @@ const RANGES: &[(&str, &str, &str, &str)] = &[
     ("gsd.update.rho", "-1", "≥ 0", "0.5"),
     ("gsd.update.eta_semantic", "-1", "≥ 0", "2"),
     ("gsd.update.eta_depth", "-1", "≥ 0", "2"),
-    ("gsd.update.min_guidance_scale", "-1", "≥ 0", "1"),
-    ("gsd.update.max_guidance_scale", "-1", "≥ 0", "2"),
-    ("gsd.update.fps", "0", "> 0", "6"),
-    ("gsd.update.motion_bucket_id", "-1", "u32", "100"),
-    ("gsd.update.noise_aug_strength", "-1", "≥ 0", "0.1"),
-    ("gsd.update.encode_chunk", "0", "> 0", "2"),
-    ("gsd.update.decode_chunk", "0", "> 0", "7"),
+    ("gsd.video.min_guidance_scale", "-1", "≥ 0", "1"),
+    ("gsd.video.max_guidance_scale", "-1", "≥ 0", "2"),
+    ("gsd.video.fps", "0", "> 0", "6"),
+    ("gsd.video.motion_bucket_id", "-1", "u32", "100"),
+    ("gsd.video.noise_aug_strength", "-1", "≥ 0", "0.1"),
+    ("gsd.video.encode_chunk", "0", "> 0", "2"),
+    ("gsd.video.decode_chunk", "0", "> 0", "7"),
 ];
 
 /// Optional numeric settings (null by default, so invisible to the walk below).

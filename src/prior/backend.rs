@@ -16,7 +16,7 @@ use super::oracle::{OracleConfig, OracleLatent, OraclePrior};
 use super::svd::sample::{SvdPipeline, COMPONENTS};
 use super::svd::schedule::{EulerDiscrete, SchedulerConfig};
 use super::svd::SvdPrior;
-use super::video::VideoPrior;
+use super::video::{VideoPrior, VideoSettings};
 use crate::nets::clip_vision::{ClipImageProcessorConfig, ClipVisionConfig, ClipVisionModel};
 use crate::nets::dpt::{DPTConfig, DptForDepthEstimation};
 use crate::nets::hub::{hf_hub_cache, read_config, ModelDir, PipelineDir};
@@ -26,6 +26,7 @@ use crate::nets::svd_vae::{AutoencoderKLTemporalDecoder, AutoencoderKLTemporalDe
 use crate::nets::vit::{ViTConfig, ViTModel};
 use crate::nets::weights::{KeyShape, Weights};
 use crate::nn::Ctx;
+use crate::splat::Splats;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Deserialize;
 use std::path::Path;
@@ -43,8 +44,13 @@ pub const DPT_DEFAULT: &str = super::mono_depth::DPT_DEFAULT;
 pub enum Backend {
     /// Seeded tiny random-weight networks, in memory.
     Tiny { seed: u64 },
-    /// The oracle video prior of a reference scene, with the tiny DINO and DPT of `seed`.
-    Oracle { seed: u64, oracle: OracleConfig },
+    /// The oracle video prior of a reference scene (`reference`, the Gaussians
+    /// `oracle.reference` names), with the tiny DINO and DPT of `seed`.
+    Oracle {
+        seed: u64,
+        oracle: OracleConfig,
+        reference: std::sync::Arc<Splats>,
+    },
     /// Each string a folder or a Hub id ("ORG/NAME") in the Hugging Face cache.
     Real {
         svd: String,
@@ -95,6 +101,8 @@ impl ImageNorm {
 pub struct GsdNets {
     /// The video model the step distils.
     pub video: Box<dyn VideoPrior>,
+    /// How it runs (`gsd.video`; the trainer sets it from the config after loading).
+    pub video_settings: VideoSettings,
     pub dino: ViTModel,
     /// Shared with the closures of the per-frame checkpoints ([`super::gsd_step::dpt_depth`]).
     pub dpt: Rc<DptForDepthEstimation>,
@@ -165,16 +173,21 @@ impl GsdNets {
         GsdNets::build_tiny(ctx, &tiny_configs()?, &TinyWeights::random(seed))
     }
 
-    /// The oracle prior of `oracle` with the tiny DINO, DPT (and VAE, for the VAE latent)
-    /// of `seed`.
-    pub fn oracle(ctx: &Ctx, seed: u64, oracle: &OracleConfig) -> Result<GsdNets> {
+    /// The oracle prior of `oracle` rendering `reference`, with the tiny DINO, DPT (and VAE,
+    /// for the VAE latent) of `seed`.
+    pub fn oracle(
+        ctx: &Ctx,
+        seed: u64,
+        oracle: &OracleConfig,
+        reference: &Splats,
+    ) -> Result<GsdNets> {
         let c = tiny_configs()?;
         let w = TinyWeights::random(seed);
         let vae = match oracle.latent {
             OracleLatent::Vae => Some(AutoencoderKLTemporalDecoder::new(ctx, &c.vae, &w.vae)?),
             OracleLatent::Pixels => None,
         };
-        let video = OraclePrior::new(&ctx.gpu, oracle, vae)?;
+        let video = OraclePrior::new(&ctx.gpu, oracle, reference, vae)?;
         GsdNets::with_guidance(ctx, Box::new(video), &c, &w)
     }
 
@@ -194,6 +207,7 @@ impl GsdNets {
     ) -> Result<GsdNets> {
         Ok(GsdNets {
             video,
+            video_settings: VideoSettings::default(),
             dino: ViTModel::new(ctx, &c.dino, &w.dino)?,
             dino_size: c.dino.image_size,
             dpt: Rc::new(DptForDepthEstimation::new(ctx, &c.dpt, &w.dpt)?),
@@ -224,11 +238,7 @@ impl GsdNets {
     pub fn check_in(b: &Backend, cache: Option<&Path>) -> Result<()> {
         let (svd, dino, dpt) = match b {
             Backend::Real { svd, dino, dpt } => (svd, dino, dpt),
-            Backend::Oracle { oracle, .. } => {
-                oracle.validate()?;
-                super::oracle::reference_splats(&oracle.reference)?;
-                return Ok(());
-            }
+            Backend::Oracle { oracle, .. } => return oracle.validate(),
             Backend::Tiny { .. } => return Ok(()),
         };
         check_pipeline(svd, cache).with_context(|| format!("the svd model {svd:?}"))?;
@@ -245,7 +255,11 @@ impl GsdNets {
     pub fn load_in(ctx: &Ctx, b: &Backend, cache: Option<&Path>) -> Result<GsdNets> {
         let (svd, dino, dpt) = match b {
             Backend::Tiny { seed } => return GsdNets::tiny(ctx, *seed),
-            Backend::Oracle { seed, oracle } => return GsdNets::oracle(ctx, *seed, oracle),
+            Backend::Oracle {
+                seed,
+                oracle,
+                reference,
+            } => return GsdNets::oracle(ctx, *seed, oracle, reference),
             Backend::Real { svd, dino, dpt } => (svd, dino, dpt),
         };
         GsdNets::check_in(b, cache)?;
@@ -258,6 +272,7 @@ impl GsdNets {
             load_dpt(ctx, dpt, cache).with_context(|| format!("loading the dpt model {dpt:?}"))?;
         Ok(GsdNets {
             video: Box::new(SvdPrior { pipe }),
+            video_settings: VideoSettings::default(),
             dino_size: dino_net.config.image_size,
             dino: dino_net,
             dino_norm,

@@ -58,20 +58,136 @@ pub enum GuidanceForm {
     Literal,
 }
 
-/// What one update needs beside the networks.
-#[derive(Debug, Clone, Copy)]
-pub struct UpdateSettings {
-    /// λ_GSD of Eq. 7 and 15.
+/// What the semantic guidance (Eq. 10–11) compares between frame s and y^k.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Semantic {
+    /// DINO `last_hidden_state` (class token and patch tokens): the paper's term.
+    Dino,
+    /// The pixels themselves (the paper's "pixel-level guidance" ablation, Table 5).
+    Pixel,
+    /// No semantic term ("w/o second-camera guidance", Table 4).
+    Off,
+}
+
+/// The settings of one update (the `gsd.update` config section): λ_GSD, ω(t), τ, K, the
+/// t range and the guidance terms. Defaults and the reading of the paper behind each are
+/// documented per field; the paper leaves most numbers open.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GsdSettings {
+    /// λ_GSD of Eq. 15 (the paper gives no value): 1e-3, from the oracle sweep
+    /// (docs/gsd_oracle.md: the largest test-view gain with a perfect and an imperfect prior,
+    /// the train views unharmed; 1e-2 and 1e-1 gain less and cost them). The log's ratio of
+    /// the GSD and the other gradients on the means is the check for another prior's latent
+    /// scale.
     pub weight: f64,
+    /// ω(t) of Eq. 6–7: 1 − ᾱ_t, DreamFusion's SDS weighting (the paper does not say).
     pub omega: Omega,
-    /// τ: the gap between the two compared levels.
+    /// τ, the gap between the two compared levels: 50 (LucidDreamer's δ_T for ISM, which
+    /// Eq. 6 follows).
     pub tau: usize,
-    /// K: DDIM steps from 0 to t − τ.
+    /// K, the DDIM inversion steps from 0 to t − τ: 3.
     pub inversion_steps: usize,
-    /// ρ_t of λ_t = γ(t)·ρ_t (Eq. 9), the same at both levels.
+    /// Levels t are drawn uniformly from [t_min, t_max] on the 1000-step grid: 50 … 500
+    /// (a prior refining a reconstruction, not generating from noise, so the upper half of
+    /// the grid is left out; t_min ≥ τ keeps t − τ on the grid).
+    pub t_min: usize,
+    pub t_max: usize,
+    /// ρ_t of λ_t = γ(t)·ρ_t (Eq. 9), constant: 1000, from the oracle sweep with pixel-level
+    /// guidance (docs/gsd_oracle.md): the guidance part of the update is ~1e-3·ρ of the
+    /// unguided part there, so ρ ≤ 10 changes nothing; 1000 adds 0.14 dB with a perfect prior
+    /// and costs the train views nothing with an imperfect one.
     pub rho: f64,
-    pub path: GuidancePath,
-    pub form: GuidanceForm,
+    /// How the guidance gradient reaches x_t: through the decoder only (the paper's Eq. 8
+    /// with x̂₀ of Eq. 5 at fixed ε̂), or also through the UNet (FreeDoM style).
+    pub guidance_path: GuidancePath,
+    /// Where Eq. 8's correction acts and with which sign: `target` (the prediction at t, in
+    /// the direction that lowers the energy) or `literal` (both levels, as printed); see
+    /// [`GuidanceForm`].
+    pub guidance_form: GuidanceForm,
+    /// Reverses the update (−λ_GSD): a control for tests of effect, which must then see the
+    /// scene get worse; never useful for training.
+    pub reverse: bool,
+    /// The semantic term (Eq. 10–11): DINO features by default.
+    pub semantic: Semantic,
+    /// η of the semantic term: 1.
+    pub eta_semantic: f64,
+    /// The warped-depth term (Eq. 12–14): on.
+    pub depth_guidance: bool,
+    /// η of the depth term: 1.
+    pub eta_depth: f64,
+}
+
+impl Default for GsdSettings {
+    fn default() -> Self {
+        GsdSettings {
+            weight: 1e-3,
+            omega: Omega::OneMinusAlphaBar,
+            tau: 50,
+            inversion_steps: 3,
+            t_min: 50,
+            t_max: 500,
+            rho: 1000.0,
+            guidance_path: GuidancePath::Decoder,
+            guidance_form: GuidanceForm::Target,
+            reverse: false,
+            semantic: Semantic::Dino,
+            eta_semantic: 1.0,
+            depth_guidance: true,
+            eta_depth: 1.0,
+        }
+    }
+}
+
+impl GsdSettings {
+    pub fn validate(&self) -> Result<()> {
+        let finite = |name: &str, v: f64| -> Result<()> {
+            ensure!(v.is_finite(), "gsd.{name} = {v} must be finite");
+            Ok(())
+        };
+        finite("weight", self.weight)?;
+        finite("rho", self.rho)?;
+        finite("eta_semantic", self.eta_semantic)?;
+        finite("eta_depth", self.eta_depth)?;
+        ensure!(self.tau >= 1, "gsd.tau must be at least 1");
+        ensure!(
+            self.inversion_steps >= 1,
+            "gsd.inversion_steps must be at least 1"
+        );
+        ensure!(
+            self.t_min <= self.t_max,
+            "gsd.t_min {} is above gsd.t_max {}",
+            self.t_min,
+            self.t_max
+        );
+        ensure!(
+            self.tau <= self.t_min,
+            "gsd.tau {} must not exceed gsd.t_min {} (t − τ ≥ 0)",
+            self.tau,
+            self.t_min
+        );
+        Ok(())
+    }
+
+    /// Whether any guidance term is on (otherwise the step is Eq. 6).
+    pub fn guided(&self) -> bool {
+        self.semantic != Semantic::Off || self.depth_guidance
+    }
+
+    /// A level t uniform in [t_min, t_max].
+    pub fn sample_t(&self, rng: &mut Rng) -> usize {
+        sample_level(rng, self.t_min, self.t_max)
+    }
+
+    /// λ_GSD with the sign of `reverse`.
+    pub fn signed_weight(&self) -> f64 {
+        if self.reverse {
+            -self.weight
+        } else {
+            self.weight
+        }
+    }
 }
 
 /// The gradient on z₀ and what the log reports about it.
@@ -96,21 +212,21 @@ pub fn sample_level(rng: &mut Rng, t_min: usize, t_max: usize) -> usize {
     t_min + rng.below(t_max - t_min + 1)
 }
 
-/// Eq. 8–9 at one level: the corrected prediction F (in the form `s.form`), ε̂(x) and the
+/// Eq. 8–9 at one level: the corrected prediction F (in the form `s.guidance_form`), ε̂(x) and the
 /// energy of x̂₀(x, ε̂). `eps_of` computes ε̂ from x ([`GuidancePath`] says whether it is
 /// differentiated).
 pub fn guided_prediction(
     ctx: &Ctx,
-    s: &UpdateSettings,
+    s: &GsdSettings,
     x: &Tensor,
     alpha_bar: f64,
     eps_of: &mut dyn FnMut(&Tensor) -> Result<Tensor>,
     energy: &mut Energy,
 ) -> Result<(Tensor, Tensor, f32)> {
-    let (g, e, eps) = guidance_gradient(ctx, x, alpha_bar, s.path, eps_of, energy)?;
+    let (g, e, eps) = guidance_gradient(ctx, x, alpha_bar, s.guidance_path, eps_of, energy)?;
     let _off = ctx.no_grad();
     // guided_eps is Eq. 8 as printed, ε̂ − λ·∇: the target form passes −λ
-    let sign = match s.form {
+    let sign = match s.guidance_form {
         GuidanceForm::Target => -1.0,
         GuidanceForm::Literal => 1.0,
     };
@@ -130,7 +246,7 @@ fn norm(ctx: &Ctx, x: &Tensor) -> Result<f32> {
 #[allow(clippy::too_many_arguments)]
 pub fn gsd_update(
     ctx: &Ctx,
-    s: &UpdateSettings,
+    s: &GsdSettings,
     z0: &Tensor,
     alphas_cumprod: &[f32],
     t: usize,
@@ -170,7 +286,7 @@ pub fn gsd_update(
                 guided_prediction(ctx, s, x, ab(level), eps_of, &mut **energy)
             };
             let (f_t, eps_t, e_t) = guided(&inv.x_t, t, &mut |x| predict(x, t))?;
-            let (f_prev, e_prev) = match (s.form, s.path) {
+            let (f_prev, e_prev) = match (s.guidance_form, s.guidance_path) {
                 (GuidanceForm::Target, _) => (inv.eps_prev.clone(), None),
                 // On the decoder path ε̂ is a constant, and the inversion's last step already
                 // predicted it at x_{t−τ}: one call saved. The UNet path differentiates it.
@@ -190,7 +306,7 @@ pub fn gsd_update(
     let diff = ctx.sub(&f_t, &f_prev)?;
     let sds = ctx.scale(&ctx.sub(&eps_t, &inv.eps_prev)?, omega as f32)?;
     let guidance = ctx.sub(&ctx.scale(&diff, omega as f32)?, &sds)?;
-    let grad_z0 = ctx.scale(&diff, (s.weight * omega) as f32)?;
+    let grad_z0 = ctx.scale(&diff, (s.signed_weight() * omega) as f32)?;
     Ok(Update {
         grad_z0,
         t,

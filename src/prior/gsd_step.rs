@@ -20,196 +20,14 @@
 
 use super::backend::GsdNets;
 use super::ddim::x0_estimate;
-use super::gsd::{gsd_update, sample_level, GuidanceForm, Omega, UpdateSettings};
-use super::guidance::{depth_guidance_distance, l1_distance, GuidancePath};
-use super::svd::condition::SvdConditioning;
+use super::gsd::{gsd_update, GsdSettings, Semantic};
+use super::guidance::{depth_guidance_distance, l1_distance};
 use super::video::{Trajectory, VideoCondition};
 use crate::nets::dpt::midas_input_size;
 use crate::nn::{AaFilter, Ctx, Tensor};
-use crate::rng::Rng;
-use anyhow::{bail, ensure, Context, Result};
-use serde::{Deserialize, Serialize};
+use anyhow::{bail, ensure, Result};
+use serde::Serialize;
 use std::cell::{Cell, RefCell};
-
-/// What the semantic guidance (Eq. 10–11) compares between frame s and y^k.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Semantic {
-    /// DINO `last_hidden_state` (class token and patch tokens): the paper's term.
-    Dino,
-    /// The pixels themselves (the paper's "pixel-level guidance" ablation, Table 5).
-    Pixel,
-    /// No semantic term ("w/o second-camera guidance", Table 4).
-    Off,
-}
-
-/// The settings of the GSD prior (the `gsd` config section). Defaults and the reading of
-/// the paper behind each are documented per field; the paper leaves most numbers open.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct GsdSettings {
-    /// λ_GSD of Eq. 15 (the paper gives no value): 1e-3, from the oracle sweep
-    /// (docs/gsd_oracle.md: the largest test-view gain with a perfect and an imperfect prior,
-    /// the train views unharmed; 1e-2 and 1e-1 gain less and cost them). The log's ratio of
-    /// the GSD and the other gradients on the means is the check for another prior's latent
-    /// scale.
-    pub weight: f64,
-    /// ω(t) of Eq. 6–7: 1 − ᾱ_t, DreamFusion's SDS weighting (the paper does not say).
-    pub omega: Omega,
-    /// τ, the gap between the two compared levels: 50 (LucidDreamer's δ_T for ISM, which
-    /// Eq. 6 follows).
-    pub tau: usize,
-    /// K, the DDIM inversion steps from 0 to t − τ: 3.
-    pub inversion_steps: usize,
-    /// Levels t are drawn uniformly from [t_min, t_max] on the 1000-step grid: 50 … 500
-    /// (a prior refining a reconstruction, not generating from noise, so the upper half of
-    /// the grid is left out; t_min ≥ τ keeps t − τ on the grid).
-    pub t_min: usize,
-    pub t_max: usize,
-    /// ρ_t of λ_t = γ(t)·ρ_t (Eq. 9), constant: 1000, from the oracle sweep with pixel-level
-    /// guidance (docs/gsd_oracle.md): the guidance part of the update is ~1e-3·ρ of the
-    /// unguided part there, so ρ ≤ 10 changes nothing; 1000 adds 0.14 dB with a perfect prior
-    /// and costs the train views nothing with an imperfect one.
-    pub rho: f64,
-    /// How the guidance gradient reaches x_t: through the decoder only (the paper's Eq. 8
-    /// with x̂₀ of Eq. 5 at fixed ε̂), or also through the UNet (FreeDoM style).
-    pub guidance_path: GuidancePath,
-    /// Where Eq. 8's correction acts and with which sign: `target` (the prediction at t, in
-    /// the direction that lowers the energy) or `literal` (both levels, as printed); see
-    /// [`GuidanceForm`].
-    pub guidance_form: GuidanceForm,
-    /// Reverses the update (−λ_GSD): a control for tests of effect, which must then see the
-    /// scene get worse; never useful for training.
-    pub reverse: bool,
-    /// The semantic term (Eq. 10–11): DINO features by default.
-    pub semantic: Semantic,
-    /// η of the semantic term: 1.
-    pub eta_semantic: f64,
-    /// The warped-depth term (Eq. 12–14): on.
-    pub depth_guidance: bool,
-    /// η of the depth term: 1.
-    pub eta_depth: f64,
-    /// Classifier-free guidance across frames, as the SVD pipeline (min at frame 1 to max at
-    /// the last); both 1 (off): GSD's update already conditions on y^j, and CFG doubles the
-    /// UNet batch.
-    pub min_guidance_scale: f64,
-    pub max_guidance_scale: f64,
-    /// SVD's micro-conditioning, the pipeline's defaults: fps 7, motion bucket 127, noise
-    /// augmentation 0.02.
-    pub fps: u32,
-    pub motion_bucket_id: u32,
-    pub noise_aug_strength: f64,
-    /// Frames per VAE encoder pass (activation checkpointing per chunk; values do not depend
-    /// on it: the encoder is per frame): 1, so the encoder's backward holds one frame's
-    /// activations (~5 GiB at 512×384, `cargo bench --bench gsd`'s plan).
-    pub encode_chunk: usize,
-    /// Frames decoded jointly by the temporal decoder in the guidance and the previews (the
-    /// pipeline's `decode_chunk_size`; changes values when below the frame count): 2. Its
-    /// backward needs ~4.2 GiB per frame of a chunk at 512×384 (the plan), so the joint
-    /// decode of 14 frames (59 GiB) cannot fit a 24 GB GPU; 2 leaves the step at ~16 GiB.
-    pub decode_chunk: usize,
-}
-
-impl Default for GsdSettings {
-    fn default() -> Self {
-        let c = SvdConditioning::default();
-        GsdSettings {
-            weight: 1e-3,
-            omega: Omega::OneMinusAlphaBar,
-            tau: 50,
-            inversion_steps: 3,
-            t_min: 50,
-            t_max: 500,
-            rho: 1000.0,
-            guidance_path: GuidancePath::Decoder,
-            guidance_form: GuidanceForm::Target,
-            reverse: false,
-            semantic: Semantic::Dino,
-            eta_semantic: 1.0,
-            depth_guidance: true,
-            eta_depth: 1.0,
-            min_guidance_scale: 1.0,
-            max_guidance_scale: 1.0,
-            fps: c.fps,
-            motion_bucket_id: c.motion_bucket_id,
-            noise_aug_strength: c.noise_aug_strength,
-            encode_chunk: 1,
-            decode_chunk: 2,
-        }
-    }
-}
-
-impl GsdSettings {
-    pub fn validate(&self) -> Result<()> {
-        let finite = |name: &str, v: f64| -> Result<()> {
-            ensure!(v.is_finite(), "gsd.{name} = {v} must be finite");
-            Ok(())
-        };
-        finite("weight", self.weight)?;
-        finite("rho", self.rho)?;
-        finite("eta_semantic", self.eta_semantic)?;
-        finite("eta_depth", self.eta_depth)?;
-        ensure!(self.tau >= 1, "gsd.tau must be at least 1");
-        ensure!(
-            self.inversion_steps >= 1,
-            "gsd.inversion_steps must be at least 1"
-        );
-        ensure!(
-            self.t_min <= self.t_max,
-            "gsd.t_min {} is above gsd.t_max {}",
-            self.t_min,
-            self.t_max
-        );
-        ensure!(
-            self.tau <= self.t_min,
-            "gsd.tau {} must not exceed gsd.t_min {} (t − τ ≥ 0)",
-            self.tau,
-            self.t_min
-        );
-        ensure!(
-            self.encode_chunk >= 1 && self.decode_chunk >= 1,
-            "gsd.encode_chunk and gsd.decode_chunk must be at least 1"
-        );
-        self.conditioning().validate().context("gsd settings")
-    }
-
-    /// The SVD conditioning these settings ask for.
-    pub fn conditioning(&self) -> SvdConditioning {
-        SvdConditioning {
-            fps: self.fps,
-            motion_bucket_id: self.motion_bucket_id,
-            noise_aug_strength: self.noise_aug_strength,
-            min_guidance_scale: self.min_guidance_scale,
-            max_guidance_scale: self.max_guidance_scale,
-        }
-    }
-
-    /// Whether any guidance term is on (otherwise the step is Eq. 6).
-    pub fn guided(&self) -> bool {
-        self.semantic != Semantic::Off || self.depth_guidance
-    }
-
-    /// A level t uniform in [t_min, t_max].
-    pub fn sample_t(&self, rng: &mut Rng) -> usize {
-        sample_level(rng, self.t_min, self.t_max)
-    }
-
-    fn update(&self) -> UpdateSettings {
-        UpdateSettings {
-            weight: if self.reverse {
-                -self.weight
-            } else {
-                self.weight
-            },
-            omega: self.omega,
-            tau: self.tau,
-            inversion_steps: self.inversion_steps,
-            rho: self.rho,
-            path: self.guidance_path,
-            form: self.guidance_form,
-        }
-    }
-}
 
 /// What one train-image pair contributes to every step on it (cache it per pair).
 pub struct GsdCondition {
@@ -261,7 +79,9 @@ pub fn condition(
     );
     check_size(nets, size)?;
     let _ng = ctx.no_grad();
-    let video = nets.video.condition(ctx, settings, y_j, aug_noise)?;
+    let video = nets
+        .video
+        .condition(ctx, &nets.video_settings, y_j, aug_noise)?;
     let semantic_target = match settings.semantic {
         Semantic::Dino => Some(dino_features(ctx, nets, y_k)?),
         Semantic::Pixel => Some(y_k.detach()),
@@ -348,24 +168,14 @@ fn resize_to(ctx: &Ctx, x: &Tensor, oh: usize, ow: usize, f: AaFilter) -> Result
 
 /// The clean video latent z₀ [1, F, C, h, w] of frames [F, 3, H, W] in [0, 1] (the prior's
 /// encoder); recorded when `frames` is tracked.
-pub fn encode_latents(
-    ctx: &Ctx,
-    nets: &GsdNets,
-    settings: &GsdSettings,
-    frames: &Tensor,
-) -> Result<Tensor> {
-    nets.video.encode(ctx, settings, frames)
+pub fn encode_latents(ctx: &Ctx, nets: &GsdNets, frames: &Tensor) -> Result<Tensor> {
+    nets.video.encode(ctx, &nets.video_settings, frames)
 }
 
 /// Frames [F, 3, H, W] in [0, 1] (unclamped) of a video latent [1, F, C, h, w] (the prior's
 /// decoder).
-pub fn decode_latents(
-    ctx: &Ctx,
-    nets: &GsdNets,
-    settings: &GsdSettings,
-    z: &Tensor,
-) -> Result<Tensor> {
-    nets.video.decode(ctx, settings, z)
+pub fn decode_latents(ctx: &Ctx, nets: &GsdNets, z: &Tensor) -> Result<Tensor> {
+    nets.video.decode(ctx, &nets.video_settings, z)
 }
 
 /// How often each network ran.
@@ -426,7 +236,7 @@ pub fn guidance_energy(
         settings.guided(),
         "no guidance term is on (the step is Eq. 6)"
     );
-    let images = ctx.phase("vae_decode", || decode_latents(ctx, nets, settings, x0))?;
+    let images = ctx.phase("vae_decode", || decode_latents(ctx, nets, x0))?;
     let mut total: Option<Tensor> = None;
     let mut add = |t: Tensor, eta: f64| -> Result<()> {
         let t = ctx.scale(&t, eta as f32)?;
@@ -579,9 +389,7 @@ pub fn gsd_step(
     check_inputs(nets, settings, inp)?;
     let _rec = ctx.enable_grad();
     let frames = inp.frames.detach().with_grad();
-    let z0 = ctx.phase("vae_encode", || {
-        encode_latents(ctx, nets, settings, &frames)
-    })?;
+    let z0 = ctx.phase("vae_encode", || encode_latents(ctx, nets, &frames))?;
     if let Some(n) = inp.start_noise {
         ensure!(
             n.shape() == z0.shape(),
@@ -591,9 +399,12 @@ pub fn gsd_step(
         );
     }
     let calls = Calls::default();
-    let video =
-        nets.video
-            .for_trajectory(ctx, settings, &inp.cond.video, inp.trajectory.as_ref())?;
+    let video = nets.video.for_trajectory(
+        ctx,
+        &nets.video_settings,
+        &inp.cond.video,
+        inp.trajectory.as_ref(),
+    )?;
     let cond = inp.cond;
     let t = inp.t;
     // ε̂ at level t, kept for the preview
@@ -618,7 +429,7 @@ pub fn gsd_step(
     };
     let update = gsd_update(
         ctx,
-        &settings.update(),
+        settings,
         &z0,
         nets.video.alphas_cumprod(),
         t,
@@ -650,7 +461,7 @@ pub fn gsd_step(
             };
             let ab = nets.video.alphas_cumprod()[t] as f64;
             let x0 = x0_estimate(ctx, &x, &eps, ab)?;
-            Some(decode_latents(ctx, nets, settings, &x0)?)
+            Some(decode_latents(ctx, nets, &x0)?)
         }
     };
     let (semantic, depth) = first.map_or((None, None), |p| (p.semantic, p.depth));

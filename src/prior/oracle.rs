@@ -16,9 +16,8 @@
 //! (`noise`, in units of s) stands in for an imperfect prior.
 
 use super::gsd_render::GsdRender;
-use super::gsd_step::GsdSettings;
 use super::svd::schedule::{EulerDiscrete, SchedulerConfig};
-use super::video::{Trajectory, VideoCondition, VideoPrior};
+use super::video::{Trajectory, VideoCondition, VideoPrior, VideoSettings};
 use crate::gpu::Gpu;
 use crate::nets::presets;
 use crate::nets::svd_vae::AutoencoderKLTemporalDecoder;
@@ -29,7 +28,6 @@ use crate::splat::Splats;
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::cell::RefCell;
-use std::path::Path;
 
 /// How frames become latents for the oracle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -91,33 +89,6 @@ impl OracleConfig {
     }
 }
 
-/// The reference Gaussians of `reference` (see [`OracleConfig::reference`]).
-pub fn reference_splats(reference: &str) -> Result<Splats> {
-    if crate::scene::is_synthetic_name(reference) {
-        let seed = crate::scene::synthetic_seed(reference)?;
-        return Ok(crate::scene::synthetic::ground_truth(seed));
-    }
-    let p = Path::new(reference);
-    if p.is_dir() {
-        let (ckpt, path) = crate::train::checkpoint::latest_good(p)?.with_context(|| {
-            format!(
-                "the oracle's reference {}: no intact checkpoint in the run folder",
-                p.display()
-            )
-        })?;
-        let _ = path;
-        return Ok(ckpt.splats);
-    }
-    if p.is_file() {
-        return crate::splat::ply::read_ply(p)
-            .with_context(|| format!("the oracle's reference {}", p.display()));
-    }
-    bail!(
-        "the oracle's reference {reference:?}: neither `synthetic[:SEED]`, a run folder nor a \
-         PLY file"
-    )
-}
-
 /// What the oracle's prediction is conditioned on: z_ref of one trajectory and s.
 pub struct OracleCondition {
     pub z_ref: Tensor,
@@ -154,11 +125,13 @@ const REF_CACHE_BYTES: u64 = 256 << 20;
 const TINY_FRAMES: usize = 4;
 
 impl OraclePrior {
-    /// The oracle of `cfg` on `gpu`; `vae` is the tiny backend's VAE for
-    /// [`OracleLatent::Vae`].
+    /// The oracle of `cfg` on `gpu`, rendering `splats` (the Gaussians `cfg.reference`
+    /// names, read by the caller: a run folder's format belongs to training); `vae` is the
+    /// tiny backend's VAE for [`OracleLatent::Vae`].
     pub fn new(
         gpu: &Gpu,
         cfg: &OracleConfig,
+        splats: &Splats,
         vae: Option<AutoencoderKLTemporalDecoder>,
     ) -> Result<OraclePrior> {
         cfg.validate()?;
@@ -166,7 +139,6 @@ impl OraclePrior {
             cfg.latent == OracleLatent::Pixels || vae.is_some(),
             "the oracle's VAE latent needs the tiny VAE"
         );
-        let splats = reference_splats(&cfg.reference)?;
         splats
             .validate()
             .with_context(|| format!("the oracle's reference {}", cfg.reference))?;
@@ -174,7 +146,7 @@ impl OraclePrior {
         let sched = EulerDiscrete::new(&SchedulerConfig::from_json(presets::SVD_SCHEDULER)?)?;
         Ok(OraclePrior {
             cfg: cfg.clone(),
-            splats: GpuSplats::upload(gpu, &splats)?,
+            splats: GpuSplats::upload(gpu, splats)?,
             sh_degree,
             rast: Rasterizer::new(gpu),
             render: GsdRender::new(gpu),
@@ -187,7 +159,7 @@ impl OraclePrior {
 
     /// z_ref of the trajectory and its spread s, from the cache when it was seen before (the
     /// same cameras and settings render the same reference, bit for bit).
-    fn reference(&self, ctx: &Ctx, s: &GsdSettings, traj: &Trajectory) -> Result<(Tensor, f64)> {
+    fn reference(&self, ctx: &Ctx, s: &VideoSettings, traj: &Trajectory) -> Result<(Tensor, f64)> {
         let key = format!("{:?}|{:?}|{:?}", traj.cams, traj.settings, s.encode_chunk);
         if let Some((_, z, sp)) = self.refs.borrow().entries.iter().find(|e| e.0 == key) {
             return Ok((z.clone(), *sp));
@@ -240,7 +212,7 @@ impl VideoPrior for OraclePrior {
         &self.alphas_cumprod
     }
 
-    fn encode(&self, ctx: &Ctx, s: &GsdSettings, frames: &Tensor) -> Result<Tensor> {
+    fn encode(&self, ctx: &Ctx, s: &VideoSettings, frames: &Tensor) -> Result<Tensor> {
         let x = ctx.add_scalar(&ctx.scale(frames, 2.0)?, -1.0)?;
         let z = match &self.vae {
             None => x,
@@ -254,7 +226,7 @@ impl VideoPrior for OraclePrior {
         ctx.reshape(&z, &shape)
     }
 
-    fn decode(&self, ctx: &Ctx, s: &GsdSettings, z: &Tensor) -> Result<Tensor> {
+    fn decode(&self, ctx: &Ctx, s: &VideoSettings, z: &Tensor) -> Result<Tensor> {
         let sh = z.shape();
         ensure!(
             sh.len() == 5 && sh[0] == 1,
@@ -275,7 +247,7 @@ impl VideoPrior for OraclePrior {
     fn condition(
         &self,
         _ctx: &Ctx,
-        _s: &GsdSettings,
+        _s: &VideoSettings,
         _y_j: &Tensor,
         _aug_noise: &Tensor,
     ) -> Result<VideoCondition> {
@@ -286,7 +258,7 @@ impl VideoPrior for OraclePrior {
     fn for_trajectory(
         &self,
         ctx: &Ctx,
-        s: &GsdSettings,
+        s: &VideoSettings,
         _pair: &VideoCondition,
         traj: Option<&Trajectory>,
     ) -> Result<VideoCondition> {

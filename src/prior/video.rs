@@ -8,12 +8,76 @@
 //! ([`super::oracle`]), an exact denoiser of a Gaussian around a reference scene's own render
 //! of the same trajectory, whose right answer is known.
 
-use super::gsd_step::GsdSettings;
+use super::svd::condition::SvdConditioning;
 use crate::nn::{Ctx, Tensor};
 use crate::render::{Camera, RenderSettings};
-use anyhow::Result;
+use anyhow::{ensure, Context, Result};
+use serde::{Deserialize, Serialize};
 use std::any::Any;
 use std::rc::Rc;
+
+/// How the video model runs (the `gsd.video` config section): its sampling conditioning
+/// and how many frames its encoder and decoder take at once. SVD reads all of it, the
+/// oracle's tiny VAE the chunk sizes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VideoSettings {
+    /// Classifier-free guidance across frames, as the SVD pipeline (min at frame 1 to max at
+    /// the last); both 1 (off): GSD's update already conditions on y^j, and CFG doubles the
+    /// UNet batch.
+    pub min_guidance_scale: f64,
+    pub max_guidance_scale: f64,
+    /// SVD's micro-conditioning, the pipeline's defaults: fps 7, motion bucket 127, noise
+    /// augmentation 0.02.
+    pub fps: u32,
+    pub motion_bucket_id: u32,
+    pub noise_aug_strength: f64,
+    /// Frames per VAE encoder pass (activation checkpointing per chunk; values do not depend
+    /// on it: the encoder is per frame): 1, so the encoder's backward holds one frame's
+    /// activations (~5 GiB at 512×384, `cargo bench --bench gsd`'s plan).
+    pub encode_chunk: usize,
+    /// Frames decoded jointly by the temporal decoder in the guidance and the previews (the
+    /// pipeline's `decode_chunk_size`; changes values when below the frame count): 2. Its
+    /// backward needs ~4.2 GiB per frame of a chunk at 512×384 (the plan), so the joint
+    /// decode of 14 frames (59 GiB) cannot fit a 24 GB GPU; 2 leaves the step at ~16 GiB.
+    pub decode_chunk: usize,
+}
+
+impl Default for VideoSettings {
+    fn default() -> Self {
+        let c = SvdConditioning::default();
+        VideoSettings {
+            min_guidance_scale: 1.0,
+            max_guidance_scale: 1.0,
+            fps: c.fps,
+            motion_bucket_id: c.motion_bucket_id,
+            noise_aug_strength: c.noise_aug_strength,
+            encode_chunk: 1,
+            decode_chunk: 2,
+        }
+    }
+}
+
+impl VideoSettings {
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            self.encode_chunk >= 1 && self.decode_chunk >= 1,
+            "gsd.video.encode_chunk and decode_chunk must be at least 1"
+        );
+        self.conditioning().validate().context("gsd.video")
+    }
+
+    /// The SVD conditioning these settings ask for.
+    pub fn conditioning(&self) -> SvdConditioning {
+        SvdConditioning {
+            fps: self.fps,
+            motion_bucket_id: self.motion_bucket_id,
+            noise_aug_strength: self.noise_aug_strength,
+            min_guidance_scale: self.min_guidance_scale,
+            max_guidance_scale: self.max_guidance_scale,
+        }
+    }
+}
 
 /// What one prediction is conditioned on: the model's own data, opaque to the step.
 #[derive(Clone)]
@@ -59,17 +123,17 @@ pub trait VideoPrior {
 
     /// The clean latent z₀ [1, F, C, h, w] of frames [F, 3, H, W] in [0, 1]; recorded when
     /// `frames` is tracked (the step back-propagates Eq. 7's gradient through it).
-    fn encode(&self, ctx: &Ctx, s: &GsdSettings, frames: &Tensor) -> Result<Tensor>;
+    fn encode(&self, ctx: &Ctx, s: &VideoSettings, frames: &Tensor) -> Result<Tensor>;
 
     /// Frames [F, 3, H, W] in [0, 1] (unclamped) of a latent [1, F, C, h, w]; differentiable.
-    fn decode(&self, ctx: &Ctx, s: &GsdSettings, z: &Tensor) -> Result<Tensor>;
+    fn decode(&self, ctx: &Ctx, s: &VideoSettings, z: &Tensor) -> Result<Tensor>;
 
     /// What depends on the pair's first image y^j [1, 3, H, W] in [0, 1] alone (cached per
     /// pair by the caller); `aug_noise` is standard normal of y^j's shape.
     fn condition(
         &self,
         ctx: &Ctx,
-        s: &GsdSettings,
+        s: &VideoSettings,
         y_j: &Tensor,
         aug_noise: &Tensor,
     ) -> Result<VideoCondition>;
@@ -79,7 +143,7 @@ pub trait VideoPrior {
     fn for_trajectory(
         &self,
         _ctx: &Ctx,
-        _s: &GsdSettings,
+        _s: &VideoSettings,
         pair: &VideoCondition,
         _traj: Option<&Trajectory>,
     ) -> Result<VideoCondition> {

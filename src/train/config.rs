@@ -361,7 +361,8 @@ impl TrainConfig {
     }
 
     pub fn from_json(text: &str) -> Result<TrainConfig> {
-        let value: Value = serde_json::from_str(text).context("not valid JSON")?;
+        let mut value: Value = serde_json::from_str(text).context("not valid JSON")?;
+        moved_keys(&mut value);
         from_value(with_base(value, 0)?)
     }
 
@@ -397,7 +398,10 @@ impl TrainConfig {
             slot = slot
                 .as_object_mut()
                 .and_then(|o| o.get_mut(part))
-                .with_context(|| format!("--set {assignment:?}: no config field {key:?}"))?;
+                .with_context(|| match moved_to(key) {
+                    Some(now) => format!("--set {assignment:?}: {key:?} is now {now:?}"),
+                    None => format!("--set {assignment:?}: no config field {key:?}"),
+                })?;
         }
         *slot = new;
         *self = from_value(value).with_context(|| format!("--set {assignment:?}"))?;
@@ -530,7 +534,7 @@ impl TrainConfig {
     /// The `gsd` section's numeric settings (the level grid has SVD's 1000 steps).
     fn gsd_ranges(&self) -> Vec<Check> {
         use Range::*;
-        let (g, u) = (&self.gsd, &self.gsd.update);
+        let (g, u, v) = (&self.gsd, &self.gsd.update, &self.gsd.video);
         let f = |x: usize| x as f64;
         let mut c = vec![
             // a step of the schedule only when GSD is on (presets without it keep 3000)
@@ -560,23 +564,23 @@ impl TrainConfig {
             Check::new("gsd.update.eta_semantic", u.eta_semantic, AtLeast(0.0)),
             Check::new("gsd.update.eta_depth", u.eta_depth, AtLeast(0.0)),
             Check::new(
-                "gsd.update.min_guidance_scale",
-                u.min_guidance_scale,
+                "gsd.video.min_guidance_scale",
+                v.min_guidance_scale,
                 AtLeast(0.0),
             ),
             Check::new(
-                "gsd.update.max_guidance_scale",
-                u.max_guidance_scale,
+                "gsd.video.max_guidance_scale",
+                v.max_guidance_scale,
                 AtLeast(0.0),
             ),
-            Check::new("gsd.update.fps", u.fps, Above(0.0)),
+            Check::new("gsd.video.fps", v.fps, Above(0.0)),
             Check::new(
-                "gsd.update.noise_aug_strength",
-                u.noise_aug_strength,
+                "gsd.video.noise_aug_strength",
+                v.noise_aug_strength,
                 AtLeast(0.0),
             ),
-            Check::new("gsd.update.encode_chunk", f(u.encode_chunk), Above(0.0)),
-            Check::new("gsd.update.decode_chunk", f(u.decode_chunk), Above(0.0)),
+            Check::new("gsd.video.encode_chunk", f(v.encode_chunk), Above(0.0)),
+            Check::new("gsd.video.decode_chunk", f(v.decode_chunk), Above(0.0)),
         ];
         if let Some(n) = g.frames {
             c.push(Check::new("gsd.frames", f(n), AtLeast(2.0)));
@@ -651,6 +655,61 @@ impl Check {
             range,
         }
     }
+}
+
+/// Settings that moved between sections, so that configs and run folders written before
+/// still load: SVD's conditioning and chunk sizes were `gsd.update.*` and are `gsd.video.*`
+/// (the update's settings name no network).
+const MOVED: [(&str, &str, &[&str]); 1] = [(
+    "update",
+    "video",
+    &[
+        "min_guidance_scale",
+        "max_guidance_scale",
+        "fps",
+        "motion_bucket_id",
+        "noise_aug_strength",
+        "encode_chunk",
+        "decode_chunk",
+    ],
+)];
+
+/// Moves the [`MOVED`] keys of `value`'s `gsd` section to their new section (a value
+/// already there wins).
+fn moved_keys(value: &mut Value) {
+    let Some(Value::Object(gsd)) = value.get_mut("gsd") else {
+        return;
+    };
+    for (from, to, keys) in MOVED {
+        let Some(Value::Object(old)) = gsd.get_mut(from) else {
+            continue;
+        };
+        let moved: Vec<(String, Value)> = keys
+            .iter()
+            .filter_map(|k| old.remove(*k).map(|v| (k.to_string(), v)))
+            .collect();
+        if moved.is_empty() {
+            continue;
+        }
+        let new = gsd
+            .entry(to)
+            .or_insert_with(|| Value::Object(Default::default()));
+        if let Value::Object(new) = new {
+            for (k, v) in moved {
+                new.entry(k).or_insert(v);
+            }
+        }
+    }
+}
+
+/// Where a [`MOVED`] key (`gsd.FROM.KEY`) is now.
+fn moved_to(key: &str) -> Option<String> {
+    let rest = key.strip_prefix("gsd.")?;
+    let (from, k) = rest.split_once('.')?;
+    MOVED
+        .iter()
+        .find(|(f, _, keys)| *f == from && keys.contains(&k))
+        .map(|(_, to, _)| format!("gsd.{to}.{k}"))
 }
 
 /// Deserialises a config value; on failure finds the field that breaks it.

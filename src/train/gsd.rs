@@ -17,18 +17,20 @@ use crate::nn::{Ctx, Tensor};
 use crate::prior::backend::{
     Backend, BackendKind, GsdNets, DINO_DEFAULT, DPT_DEFAULT, SVD_DEFAULT,
 };
+use crate::prior::gsd::GsdSettings;
 use crate::prior::gsd_render::{
     prior_size_in, trajectory_cameras, GsdRender, TrajectoryDepthConfig, TrajectoryDepthLoss,
     TrajectoryRender,
 };
-use crate::prior::gsd_step::{self, GsdCondition, GsdSettings, StepInputs};
+use crate::prior::gsd_step::{self, GsdCondition, StepInputs};
 use crate::prior::mono_depth::MonoMap;
 use crate::prior::oracle::OracleConfig;
 use crate::prior::pick_pair;
-use crate::prior::video::Trajectory;
+use crate::prior::video::{Trajectory, VideoSettings};
 use crate::render::raster::GpuGrads;
 use crate::rng::Rng;
 use crate::scene::Scene;
+use crate::splat::Splats;
 use anyhow::{ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -77,6 +79,9 @@ pub struct GsdConfig {
     pub preview_every: u32,
     /// The update itself: λ_GSD, ω(t), τ, K, t range, guidance terms and their switches.
     pub update: GsdSettings,
+    /// How the video model runs: SVD's conditioning (CFG, fps, motion bucket, noise
+    /// augmentation) and its encoder/decoder chunk sizes.
+    pub video: VideoSettings,
     /// The oracle prior's reference and settings (backend "oracle").
     pub oracle: OracleConfig,
 }
@@ -98,19 +103,22 @@ impl Default for GsdConfig {
             alpha_min: 0.5,
             preview_every: 500,
             update: GsdSettings::default(),
+            video: VideoSettings::default(),
             oracle: OracleConfig::default(),
         }
     }
 }
 
 impl GsdConfig {
-    /// Where the networks come from (the tiny backend is seeded by the run's seed).
+    /// Where the networks come from (the tiny backend is seeded by the run's seed); the
+    /// oracle's reference Gaussians are read here.
     pub fn backend(&self, seed: u64) -> Result<Backend> {
         Ok(match self.backend {
             BackendKind::Tiny => Backend::Tiny { seed },
             BackendKind::Oracle => Backend::Oracle {
                 seed,
                 oracle: self.oracle.clone(),
+                reference: Arc::new(oracle_reference(&self.oracle.reference)?),
             },
             BackendKind::Real => Backend::Real {
                 svd: self.svd.clone(),
@@ -133,9 +141,10 @@ impl GsdConfig {
         if let Some(n) = self.frames {
             ensure!(n >= 2, "gsd.frames {n} must be at least 2");
         }
-        if let Backend::Oracle { oracle, .. } = self.backend(0)? {
-            oracle.validate()?;
+        if self.backend == BackendKind::Oracle {
+            self.oracle.validate()?;
         }
+        self.video.validate()?;
         self.update.validate().context("gsd.update")
     }
 
@@ -152,6 +161,33 @@ impl GsdConfig {
         }
         Ok(())
     }
+}
+
+/// The Gaussians the oracle's `reference` names (see [`OracleConfig::reference`]): the
+/// synthetic scene's ground truth, a run folder's newest intact checkpoint, or a PLY.
+pub fn oracle_reference(reference: &str) -> Result<Splats> {
+    if crate::scene::is_synthetic_name(reference) {
+        let seed = crate::scene::synthetic_seed(reference)?;
+        return Ok(crate::scene::synthetic::ground_truth(seed));
+    }
+    let p = Path::new(reference);
+    if p.is_dir() {
+        let (ckpt, _) = super::checkpoint::latest_good(p)?.with_context(|| {
+            format!(
+                "the oracle's reference {}: no intact checkpoint in the run folder",
+                p.display()
+            )
+        })?;
+        return Ok(ckpt.splats);
+    }
+    if p.is_file() {
+        return crate::splat::ply::read_ply(p)
+            .with_context(|| format!("the oracle's reference {}", p.display()));
+    }
+    anyhow::bail!(
+        "the oracle's reference {reference:?}: neither `synthetic[:SEED]`, a run folder nor a \
+         PLY file"
+    )
 }
 
 /// What a GSD step logs (log.jsonl `gsd`; the progress line shows t and ‖F_t − F_{t−τ}‖).
@@ -286,7 +322,9 @@ impl Gsd {
             train.len()
         );
         let ctx = Ctx::new(Arc::new(gpu.share()));
-        let nets = GsdNets::load(&ctx, &cfg.backend(seed)?).context("the GSD prior's networks")?;
+        let mut nets =
+            GsdNets::load(&ctx, &cfg.backend(seed)?).context("the GSD prior's networks")?;
+        nets.video_settings = cfg.video.clone();
         let frames = cfg.frames.unwrap_or_else(|| nets.frames());
         let second = cfg.second_frame.unwrap_or(frames.div_ceil(2)).max(2);
         ensure!(
@@ -472,6 +510,15 @@ impl Objective for Gsd {
         "gsd"
     }
 
+    fn start_profile(&mut self) {
+        self.ctx.start_profile();
+    }
+
+    fn take_profile(&mut self) -> Vec<(&'static str, f64)> {
+        let phases = self.ctx.take_profile();
+        phases.iter().map(|p| (p.name, p.ms)).collect()
+    }
+
     fn prepare(&mut self, info: &StepInfo, _rng: &mut Rng) -> Result<bool> {
         let on = self.cfg.active(info.it);
         if on {
@@ -491,10 +538,11 @@ impl Objective for Gsd {
             self.second,
             self.size,
         )?;
-        self.traj = Some(
+        let traj = self.ctx.phase("trajectory_render", || {
             self.render
-                .render(cx.gpu, cx.rast, cx.splats, &cams, cx.settings)?,
-        );
+                .render(cx.gpu, cx.rast, cx.splats, &cams, cx.settings)
+        })?;
+        self.traj = Some(traj);
         Ok(())
     }
 
@@ -509,7 +557,9 @@ impl Objective for Gsd {
             self.mono(gpu, cx.scene)?;
         }
         let traj = self.traj.take().expect("rendered before the backward");
-        let frames = self.render.frames_tensor(&self.ctx, &traj)?;
+        let frames = self.ctx.phase("frames_tensor", || {
+            self.render.frames_tensor(&self.ctx, &traj)
+        })?;
         let dcfg = self.depth_config();
         let targets = match depth_on {
             true => Some(self.render.warped_targets(
@@ -522,42 +572,46 @@ impl Objective for Gsd {
             false => None,
         };
         let preview = self.preview_now(cx.it);
-        let out = gsd_step::gsd_step(
-            &self.ctx,
-            &self.nets,
-            &self.cfg.update,
-            &StepInputs {
-                frames: &frames,
-                cond: &self.conds[&self.pair],
-                s: self.second - 1,
-                warped: targets
-                    .as_ref()
-                    .filter(|_| self.cfg.update.depth_guidance)
-                    .map(|t| (&t.depth, &t.mask)),
-                t: self.t,
-                start_noise: None,
-                trajectory: Some(Trajectory {
-                    cams: &traj.cams,
-                    settings: cx.settings,
-                    seed: stream(cx.seed, cx.it as u64, ORACLE).next_u64(),
-                }),
-                preview,
-            },
-        )?;
+        let out = self.ctx.phase("gsd_step", || {
+            gsd_step::gsd_step(
+                &self.ctx,
+                &self.nets,
+                &self.cfg.update,
+                &StepInputs {
+                    frames: &frames,
+                    cond: &self.conds[&self.pair],
+                    s: self.second - 1,
+                    warped: targets
+                        .as_ref()
+                        .filter(|_| self.cfg.update.depth_guidance)
+                        .map(|t| (&t.depth, &t.mask)),
+                    t: self.t,
+                    start_noise: None,
+                    trajectory: Some(Trajectory {
+                        cams: &traj.cams,
+                        settings: cx.settings,
+                        seed: stream(cx.seed, cx.it as u64, ORACLE).next_u64(),
+                    }),
+                    preview,
+                },
+            )
+        })?;
         let depth: Option<TrajectoryDepthLoss> = match (&targets, self.cfg.depth_weight > 0.0) {
             (Some(t), true) => Some(self.render.depth_loss(gpu, &traj, t, &dcfg)?),
             _ => None,
         };
-        self.render.backward(
-            gpu,
-            &self.ctx,
-            cx.rast,
-            cx.splats,
-            &traj,
-            Some(&out.grad_frames),
-            depth.as_ref(),
-            grads,
-        )?;
+        self.ctx.phase("trajectory_backward", || {
+            self.render.backward(
+                gpu,
+                &self.ctx,
+                cx.rast,
+                cx.splats,
+                &traj,
+                Some(&out.grad_frames),
+                depth.as_ref(),
+                grads,
+            )
+        })?;
         if let (true, Some(x0)) = (preview, out.x0_frames.as_ref()) {
             self.write_preview(cx.it, &traj, &frames, x0)?;
         }

@@ -156,6 +156,17 @@ pub trait Objective {
 
     /// The run folder, for objectives that write files there (previews).
     fn set_run_dir(&mut self, _dir: &std::path::Path) {}
+
+    /// Starts timing its own phases (benches; [`Trainer::enable_profiling`]).
+    ///
+    /// [`Trainer::enable_profiling`]: super::trainer::Trainer::enable_profiling
+    fn start_profile(&mut self) {}
+
+    /// Its phases' milliseconds since [`Objective::start_profile`] (they run inside the
+    /// trainer's render and backward phases).
+    fn take_profile(&mut self) -> Vec<(&'static str, f64)> {
+        Vec::new()
+    }
 }
 
 /// Per-image-size outputs of an objective, made at first use.

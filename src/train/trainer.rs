@@ -217,14 +217,24 @@ impl<'g> Trainer<'g> {
     pub fn enable_profiling(&mut self) {
         self.rast = Rasterizer::with_profiling(self.gpu);
         self.profiler.acc = Some(Vec::new());
+        for o in self.objectives.iter_mut() {
+            o.start_profile();
+        }
     }
 
     /// (phase, total ms) since the last call, in first-seen order: the trainer's phases, then
-    /// the rasterizer's passes (which make up render_forward and render_backward).
+    /// the rasterizer's passes and the objectives' own phases (both inside render_forward
+    /// and render_backward; an objective's phases include the rasterizer passes it runs).
     pub fn take_profile(&mut self) -> Vec<(&'static str, f64)> {
         let mut out = self.profiler.acc.replace(Vec::new()).unwrap_or_default();
         for (name, ms) in self.rast.take_profile() {
             add_ms(&mut out, name, ms);
+        }
+        for o in self.objectives.iter_mut() {
+            for (name, ms) in o.take_profile() {
+                add_ms(&mut out, name, ms);
+            }
+            o.start_profile();
         }
         out
     }

@@ -11,8 +11,7 @@ pub mod condition;
 pub mod sample;
 pub mod schedule;
 
-use super::gsd_step::GsdSettings;
-use super::video::{VideoCondition, VideoPrior};
+use super::video::{VideoCondition, VideoPrior, VideoSettings};
 use crate::nn::{Ctx, Tensor};
 use anyhow::{ensure, Result};
 use condition::{clip_embeds, SvdConditioning};
@@ -56,7 +55,7 @@ impl VideoPrior for SvdPrior {
     }
 
     /// z₀ = scaling_factor · mean of the VAE posterior of the frames mapped to [−1, 1].
-    fn encode(&self, ctx: &Ctx, s: &GsdSettings, frames: &Tensor) -> Result<Tensor> {
+    fn encode(&self, ctx: &Ctx, s: &VideoSettings, frames: &Tensor) -> Result<Tensor> {
         let vae = &self.pipe.vae;
         let x = ctx.add_scalar(&ctx.scale(frames, 2.0)?, -1.0)?;
         let post = vae.encode_checkpointed(ctx, &x, s.encode_chunk)?;
@@ -68,7 +67,7 @@ impl VideoPrior for SvdPrior {
 
     /// (x + 1)/2 of the temporal decoder's output, `decode_chunk` frames at a time as the
     /// pipeline decodes.
-    fn decode(&self, ctx: &Ctx, s: &GsdSettings, z: &Tensor) -> Result<Tensor> {
+    fn decode(&self, ctx: &Ctx, s: &VideoSettings, z: &Tensor) -> Result<Tensor> {
         let vae = &self.pipe.vae;
         let sh = z.shape();
         ensure!(
@@ -84,7 +83,7 @@ impl VideoPrior for SvdPrior {
     fn condition(
         &self,
         ctx: &Ctx,
-        s: &GsdSettings,
+        s: &VideoSettings,
         y_j: &Tensor,
         aug_noise: &Tensor,
     ) -> Result<VideoCondition> {
@@ -107,7 +106,7 @@ impl VideoPrior for SvdPrior {
     fn for_trajectory(
         &self,
         _ctx: &Ctx,
-        s: &GsdSettings,
+        s: &VideoSettings,
         pair: &VideoCondition,
         _traj: Option<&super::video::Trajectory>,
     ) -> Result<VideoCondition> {
