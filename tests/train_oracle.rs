@@ -1,11 +1,12 @@
 //! The GSD loop end to end, judged by what it does to a scene: with the oracle prior (a video
 //! model that has seen the synthetic scene's ground truth) a few-shot run beats the same run
 //! without a prior on the test views, and the same run with the update reversed does worse,
-//! so the test can fail. The split: the synthetic scene's 2 views from random initial points
-//! (the `synthetic_oracle` preset's `init`; with the scene's own points the geometry is given
-//! and a prior has little to add), 300 steps, GSD from step 50 on every step.
-//! docs/gsd_oracle.md has the sweep behind the settings and the runs on every view. Measured
-//! on lavapipe: none 19.88 dB, oracle 21.64 (+1.76), reversed 6.3; every view 22.19.
+//! so the test can fail. The split: the synthetic scene's 2 views at half size (128×96) from
+//! random initial points (the `synthetic_oracle` preset's `init`; with the scene's own points
+//! the geometry is given and a prior has little to add), 400 steps, GSD from step 50 on every
+//! step with 3 trajectory frames (4 gain the same and cost a quarter more). docs/gsd_oracle.md
+//! has the sweep behind the settings and the runs on every view. Measured on lavapipe: none
+//! 20.56 dB, oracle 23.24 (+2.68), reversed 6.20; every view 24.30 (3.7 dB above none).
 
 mod common;
 
@@ -25,7 +26,14 @@ fn train_and_eval(out: &Path, extra: &[&str]) -> (f64, f64) {
     let bin = env!("CARGO_BIN_EXE_gsd");
     let o = Command::new(bin)
         .args(["train", "--scene", "synthetic", "--views", VIEWS, "--quiet"])
-        .args(["--iters", ITERS, "--set", "init=random"])
+        .args([
+            "--iters",
+            ITERS,
+            "--set",
+            "init=random",
+            "--set",
+            "resolution=2",
+        ])
         .args(extra)
         .arg("--out")
         .arg(out)
@@ -50,13 +58,20 @@ fn train_and_eval(out: &Path, extra: &[&str]) -> (f64, f64) {
 }
 
 const VIEWS: &str = "2";
-const ITERS: &str = "300";
+const ITERS: &str = "400";
 
 #[test]
 fn the_oracle_prior_improves_a_few_shot_scene_and_its_reverse_does_not() {
     let (none, oracle, reverse) = (tmp("none"), tmp("oracle"), tmp("reverse"));
     let (p_none, t_none) = train_and_eval(&none, &[]);
-    let gsd = ["--config", "synthetic_oracle", "--prior", "gsd"];
+    let gsd = [
+        "--config",
+        "synthetic_oracle",
+        "--prior",
+        "gsd",
+        "--set",
+        "gsd.frames=3",
+    ];
     let (p_oracle, t_oracle) = train_and_eval(&oracle, &gsd);
     let mut rev = gsd.to_vec();
     rev.extend(["--set", "gsd.update.reverse=true"]);
