@@ -225,8 +225,12 @@ impl<'g> Trainer<'g> {
     /// (phase, total ms) since the last call, in first-seen order: the trainer's phases, then
     /// the rasterizer's passes and the objectives' own phases (both inside render_forward
     /// and render_backward; an objective's phases include the rasterizer passes it runs).
+    /// Empty (and nothing starts timing) unless [`Trainer::enable_profiling`] was called.
     pub fn take_profile(&mut self) -> Vec<(&'static str, f64)> {
-        let mut out = self.profiler.acc.replace(Vec::new()).unwrap_or_default();
+        let Some(acc) = self.profiler.acc.as_mut() else {
+            return Vec::new();
+        };
+        let mut out = std::mem::take(acc);
         for (name, ms) in self.rast.take_profile() {
             add_ms(&mut out, name, ms);
         }
@@ -234,6 +238,7 @@ impl<'g> Trainer<'g> {
             for (name, ms) in o.take_profile() {
                 add_ms(&mut out, name, ms);
             }
+            // the objectives' timers stop when read: keep timing the next steps
             o.start_profile();
         }
         out
