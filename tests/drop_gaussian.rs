@@ -11,7 +11,7 @@ use gsd::render::reference::RefParams;
 use gsd::render::reference::{fd_gradients_with_opacity_mult, render_params_with_opacity_mult};
 use gsd::render::{Camera, RenderSettings};
 use gsd::splat::Splats;
-use gsd::train::config::{DropConfig, DropSchedule};
+use gsd::train::drop_gaussian::{DropConfig, DropSchedule};
 use gsd::train::regularise::{self, DropDraw, Regularisers};
 
 /// What a forward and backward with an optional multiplier produce.

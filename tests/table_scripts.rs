@@ -5,6 +5,9 @@
 
 mod common;
 
+use gsd::train::binocular::BinocularConfig;
+use gsd::train::drop_gaussian::DropConfig;
+use gsd::train::opacity_decay::OpacityDecayConfig;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -349,10 +352,10 @@ fn gsd_paper_jobs_use_the_paper_preset_without_mono_depth() {
         assert!(c.gsd.depth_weight > 0.0, "L_depth on the trajectory frames");
         assert_eq!(
             (
-                c.drop.rate,
-                c.opacity_decay.factor,
+                c.section::<DropConfig>().rate,
+                c.section::<OpacityDecayConfig>().factor,
                 c.depth.weight,
-                c.binocular.weight
+                c.section::<BinocularConfig>().weight
             ),
             (0.0, 1.0, 0.0, 0.0),
             "{c:?}"
@@ -360,7 +363,7 @@ fn gsd_paper_jobs_use_the_paper_preset_without_mono_depth() {
         assert_eq!(c.depth.maps, None);
         let ours = resolved_train_config(&ours[0].replace(" --mono-depth dpt", ""));
         assert_eq!(c.gsd, ours.gsd, "the same GSD section in both recipes");
-        assert!(ours.drop.rate > 0.0);
+        assert!(ours.section::<DropConfig>().rate > 0.0);
         // jobs.tsv names the method, its run folder by it
         let jobs = std::fs::read_to_string(out.join("jobs.tsv")).unwrap();
         let rows: Vec<&str> = jobs

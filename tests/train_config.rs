@@ -7,8 +7,12 @@ use gsd::loss::depth::{DepthSpace, MonoDepth};
 use gsd::prior::backend::BackendKind;
 use gsd::splat::Splats;
 use gsd::train::adam::AdamState;
+use gsd::train::binocular::BinocularConfig;
 use gsd::train::checkpoint::{self, Checkpoint, RunInfo};
-use gsd::train::config::{DropSchedule, TrainConfig, PRESETS};
+use gsd::train::config::{TrainConfig, PRESETS};
+use gsd::train::drop_gaussian::DropConfig;
+use gsd::train::drop_gaussian::DropSchedule;
+use gsd::train::opacity_decay::OpacityDecayConfig;
 
 fn tmp(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("gsd_train_config_{}", std::process::id()));
@@ -59,24 +63,25 @@ fn fewshot_presets_are_their_dataset_preset_plus_the_regularisers() {
         } else {
             assert_eq!(few.method, "3DGS + DropGaussian + opacity decay");
         }
-        assert_eq!(few.drop.rate, 0.1);
-        assert_eq!(few.drop.schedule, DropSchedule::Linear);
-        assert_eq!(few.opacity_decay.factor, 0.995);
+        assert_eq!(few.section::<DropConfig>().rate, 0.1);
+        assert_eq!(few.section::<DropConfig>().schedule, DropSchedule::Linear);
+        assert_eq!(few.section::<OpacityDecayConfig>().factor, 0.995);
         assert_eq!(few.depth.weight, 0.0, "no depth loss without maps");
         assert_eq!(
-            few.binocular.weight, 0.0,
+            few.section::<BinocularConfig>().weight,
+            0.0,
             "binocular consistency: exposed, off"
         );
         // everything else is the dataset preset's
         few.method = base.method.clone();
-        few.drop = base.drop.clone();
-        few.opacity_decay = base.opacity_decay.clone();
+        *few.section_mut::<DropConfig>() = base.section::<DropConfig>().clone();
+        *few.section_mut::<OpacityDecayConfig>() = base.section::<OpacityDecayConfig>().clone();
         assert_eq!(few, base, "{dataset}_fewshot drifted from {dataset}");
     }
     // the base presets keep every regulariser off
     let base = TrainConfig::preset("llff").unwrap();
-    assert_eq!(base.drop.rate, 0.0);
-    assert_eq!(base.opacity_decay.factor, 1.0);
+    assert_eq!(base.section::<DropConfig>().rate, 0.0);
+    assert_eq!(base.section::<OpacityDecayConfig>().factor, 1.0);
     assert_eq!(base.depth, TrainConfig::default().depth);
 }
 
@@ -92,11 +97,11 @@ fn gsd_paper_presets_are_the_papers_recipe() {
         assert_eq!(c.dataset, dataset);
         assert!(c.method.contains("the paper's recipe"), "{}", c.method);
         // nothing of ours: no DropGaussian, opacity decay, train-view depth loss, binocular
-        assert_eq!(c.drop.rate, 0.0, "{name}");
-        assert_eq!(c.opacity_decay.factor, 1.0, "{name}");
+        assert_eq!(c.section::<DropConfig>().rate, 0.0, "{name}");
+        assert_eq!(c.section::<OpacityDecayConfig>().factor, 1.0, "{name}");
         assert_eq!(c.depth.weight, 0.0, "{name}");
         assert_eq!(c.depth.maps, None, "{name}");
-        assert_eq!(c.binocular.weight, 0.0, "{name}");
+        assert_eq!(c.section::<BinocularConfig>().weight, 0.0, "{name}");
         assert!(c.densify.enabled);
         assert_eq!((c.densify.from, c.densify.interval), (500, 100), "{name}");
         // GSD from step 3000, with L_depth on the trajectory frames
@@ -108,7 +113,10 @@ fn gsd_paper_presets_are_the_papers_recipe() {
         let ours = TrainConfig::preset(&format!("{dataset}_gsd")).unwrap();
         assert_eq!(c.gsd, ours.gsd, "{name}");
         assert_eq!(c.iters, ours.iters, "{name}");
-        assert!(ours.drop.rate > 0.0 && ours.opacity_decay.factor < 1.0);
+        assert!(
+            ours.section::<DropConfig>().rate > 0.0
+                && ours.section::<OpacityDecayConfig>().factor < 1.0
+        );
         // everything else is the plain dataset preset's (mip360: the paper's 30k steps)
         let base = TrainConfig::preset(dataset).unwrap();
         assert_eq!(c.iters, if dataset == "mip360" { 30_000 } else { 10_000 });
@@ -148,7 +156,7 @@ fn regulariser_keys_set_and_validate() {
     c.validate().unwrap();
     assert_eq!(c.depth.space, DepthSpace::Raw);
     assert_eq!(c.depth.mono, MonoDepth::Inverse);
-    assert_eq!(c.drop.ramp_until, Some(300));
+    assert_eq!(c.section::<DropConfig>().ramp_until, Some(300));
     let e = format!("{:#}", c.clone().set("depth.mono=upside_down").unwrap_err());
     assert!(e.contains("depth.mono"), "{e}");
     let e = format!("{:#}", c.clone().set("drop.rato=0.1").unwrap_err());
@@ -164,6 +172,45 @@ fn regulariser_keys_set_and_validate() {
         let e = format!("{:#}", d.validate().unwrap_err());
         assert!(e.contains(field), "{bad}: {e}");
     }
+}
+
+/// The regularisers' own sections (`drop`, `opacity_decay`, `binocular`) behave as fields:
+/// they are written out, read back equal, filled with defaults when absent, and a misspelt key
+/// inside one or a section no regulariser registers is refused by name.
+#[test]
+fn regulariser_sections_behave_as_config_fields() {
+    let mut c = TrainConfig::preset("llff_fewshot").unwrap();
+    c.section_mut::<BinocularConfig>().weight = 0.25;
+    let v = serde_json::to_value(&c).unwrap();
+    for key in ["drop", "opacity_decay", "binocular"] {
+        assert!(v[key].is_object(), "{key} missing from {v}");
+    }
+    assert_eq!(v["binocular"]["weight"], 0.25);
+    let back = TrainConfig::from_json(&v.to_string()).unwrap();
+    assert_eq!(back, c);
+    // absent sections take their defaults; a partial one keeps its other defaults
+    let c = TrainConfig::from_json(r#"{"drop": {"rate": 0.2}}"#).unwrap();
+    assert_eq!(c.section::<DropConfig>().rate, 0.2);
+    assert_eq!(c.section::<DropConfig>().schedule, DropSchedule::Constant);
+    assert_eq!(c.section::<BinocularConfig>(), &BinocularConfig::default());
+    assert_eq!(c.section::<OpacityDecayConfig>().factor, 1.0);
+    for (json, named) in [
+        (r#"{"drop": {"rat": 0.2}}"#, "drop.rat"),
+        (r#"{"drop": {"rate": "high"}}"#, "drop.rate"),
+        (r#"{"dropp": {"rate": 0.2}}"#, "dropp"),
+        (r#"{"binocular": 3}"#, "binocular"),
+    ] {
+        let e = format!("{:#}", TrainConfig::from_json(json).unwrap_err());
+        assert!(e.contains(named), "{json}: {e}");
+    }
+    // the schedule-dependent default is resolved into the run's config.json
+    let mut c = TrainConfig {
+        iters: 700,
+        ..TrainConfig::default()
+    };
+    c.set("drop.rate=0.1").unwrap();
+    c.sections.resolve(c.iters);
+    assert_eq!(c.section::<DropConfig>().ramp_until, Some(700));
 }
 
 fn train_args(args: &[&str]) -> gsd::cli::TrainArgs {
@@ -224,7 +271,10 @@ fn prior_none_selects_the_fewshot_presets() {
     // --config still picks any preset, --set still overrides
     let a = train_args(&["--config", "llff_fewshot", "--set", "drop.rate=0.3"]);
     let c = gsd::cli::commands_train_config(&a).unwrap();
-    assert_eq!((c.dataset.as_str(), c.drop.rate), ("llff", 0.3));
+    assert_eq!(
+        (c.dataset.as_str(), c.section::<DropConfig>().rate),
+        ("llff", 0.3)
+    );
 
     // a real LLFF scene, when the data is there: --prior none (the default) is llff_fewshot
     let Some(fern) = common::data("llff/fern") else {

@@ -11,10 +11,14 @@ use gsd::prior::mono_depth::{self, MonoDepthSource};
 use gsd::render::grads::add_assign_chunked;
 use gsd::scene::npy::{read_npy, save_npy_f32, write_npy_f64};
 use gsd::scene::synthetic;
+use gsd::train::binocular::BinocularConfig;
 use gsd::train::checkpoint::{self, RunInfo};
-use gsd::train::config::{DropSchedule, TrainConfig};
+use gsd::train::config::TrainConfig;
+use gsd::train::drop_gaussian::DropConfig;
+use gsd::train::drop_gaussian::DropSchedule;
 use gsd::train::folder;
 use gsd::train::log::LogRecord;
+use gsd::train::opacity_decay::OpacityDecayConfig;
 use gsd::train::regularise::opacity_decay_f64;
 use gsd::train::run::{self, TrainOptions};
 use gsd::train::trainer::Trainer;
@@ -122,13 +126,13 @@ fn depth_loss_changes_training_and_decreases() {
 fn binocular_loss_from_its_step_joins_the_total_and_changes_training() {
     let gpu = gpu();
     let mut cfg = config(24);
-    cfg.binocular.weight = 0.7;
-    cfg.binocular.from_step = 10;
+    cfg.section_mut::<BinocularConfig>().weight = 0.7;
+    cfg.section_mut::<BinocularConfig>().from_step = 10;
     let mut with = trainer(&gpu, cfg.clone(), None);
     let rec = steps(&mut with, 24);
     for r in &rec {
         let rgb = (1.0 - cfg.ssim_lambda) * r.l1 + cfg.ssim_lambda * (1.0 - r.ssim);
-        match r.binocular_loss {
+        match r.field("binocular_loss") {
             None => assert!(r.step < 10, "step {}: no binocular loss", r.step),
             Some(l) => {
                 assert!(
@@ -139,7 +143,7 @@ fn binocular_loss_from_its_step_joins_the_total_and_changes_training() {
                 // a few-pixel shift of a textured scene: clearly nonzero, far below the L1 of
                 // unrelated images
                 assert!(l > 1e-3 && l < 0.3, "step {}: L_bino {l}", r.step);
-                let total = rgb + cfg.binocular.weight * l;
+                let total = rgb + cfg.section::<BinocularConfig>().weight * l;
                 assert!((r.loss - total).abs() < 1e-4, "loss {} ≠ {total}", r.loss);
             }
         }
@@ -147,16 +151,21 @@ fn binocular_loss_from_its_step_joins_the_total_and_changes_training() {
     // the shifted render as a fixed second view: the same loss at its first step, other
     // parameters after (the gradient reaches the model through the train view alone)
     let mut det_cfg = cfg.clone();
-    det_cfg.binocular.detach_shifted = true;
+    det_cfg.section_mut::<BinocularConfig>().detach_shifted = true;
     let mut detached = trainer(&gpu, det_cfg, None);
     let rec_d = steps(&mut detached, 24);
-    assert_eq!(rec_d[9].binocular_loss, rec[9].binocular_loss);
-    assert!(rec_d[10..].iter().all(|r| r.binocular_loss.is_some()));
+    assert_eq!(
+        rec_d[9].field("binocular_loss"),
+        rec[9].field("binocular_loss")
+    );
+    assert!(rec_d[10..]
+        .iter()
+        .all(|r| r.field("binocular_loss").is_some()));
     assert_ne!(detached.splats.download(&gpu), with.splats.download(&gpu));
-    cfg.binocular.weight = 0.0;
+    cfg.section_mut::<BinocularConfig>().weight = 0.0;
     let mut without = trainer(&gpu, cfg, None);
     let rec0 = steps(&mut without, 24);
-    assert!(rec0.iter().all(|r| r.binocular_loss.is_none()));
+    assert!(rec0.iter().all(|r| r.field("binocular_loss").is_none()));
     let (a, b) = (with.splats.download(&gpu), without.splats.download(&gpu));
     // identical until the loss starts (the shift is drawn only at steps with it), different after
     assert_eq!(
@@ -237,7 +246,7 @@ fn opacity_decays_only_in_the_densification_window() {
     cfg.densify.enabled = false; // the window applies without densification too
     cfg.densify.from = 2;
     cfg.densify.until = Some(8);
-    cfg.opacity_decay.factor = 0.9;
+    cfg.section_mut::<OpacityDecayConfig>().factor = 0.9;
     let mut t = trainer(&gpu, cfg, None);
     let start = t.splats.download(&gpu).opacities;
     let decayed = |times: usize| -> Vec<f64> {
@@ -270,15 +279,15 @@ fn drop_gaussian_changes_training_with_its_schedule() {
     let gpu = gpu();
     let run = |rate: f32| {
         let mut cfg = config(12);
-        cfg.drop.rate = rate;
-        cfg.drop.schedule = DropSchedule::Linear;
-        cfg.drop.ramp_until = Some(6);
+        cfg.section_mut::<DropConfig>().rate = rate;
+        cfg.section_mut::<DropConfig>().schedule = DropSchedule::Linear;
+        cfg.section_mut::<DropConfig>().ramp_until = Some(6);
         let mut t = trainer(&gpu, cfg, None);
         let rec = steps(&mut t, 12);
         (rec, t.splats.download(&gpu))
     };
     let (rec, dropped) = run(0.4);
-    let rates: Vec<f32> = rec.iter().map(|r| r.drop_rate.unwrap()).collect();
+    let rates: Vec<f32> = rec.iter().map(|r| r.field("drop_rate").unwrap()).collect();
     for (i, r) in rates.iter().enumerate() {
         let want = 0.4 * ((i + 1).min(6) as f32 / 6.0);
         assert!(
@@ -288,7 +297,7 @@ fn drop_gaussian_changes_training_with_its_schedule() {
         );
     }
     let (rec0, plain) = run(0.0);
-    assert!(rec0.iter().all(|r| r.drop_rate.is_none()));
+    assert!(rec0.iter().all(|r| r.field("drop_rate").is_none()));
     assert_ne!(dropped, plain, "dropping changed nothing");
     // a run is reproducible: the masks are a function of (seed, step, index)
     assert_eq!(run(0.4).1, dropped);
@@ -482,11 +491,11 @@ fn resume_config() -> TrainConfig {
     c.densify.opacity_reset_interval = 30;
     c.depth.weight = 0.2;
     c.depth.mono = MonoDepth::AsGiven;
-    c.drop.rate = 0.3;
-    c.drop.schedule = DropSchedule::Linear;
-    c.opacity_decay.factor = 0.99;
-    c.binocular.weight = 0.3;
-    c.binocular.from_step = 12;
+    c.section_mut::<DropConfig>().rate = 0.3;
+    c.section_mut::<DropConfig>().schedule = DropSchedule::Linear;
+    c.section_mut::<OpacityDecayConfig>().factor = 0.99;
+    c.section_mut::<BinocularConfig>().weight = 0.3;
+    c.section_mut::<BinocularConfig>().from_step = 12;
     c
 }
 
@@ -525,9 +534,9 @@ fn resume_with_every_regulariser_is_bit_identical() {
     assert_eq!(ca.stats, cb.stats, "densification statistics differ");
     assert_eq!(ca.rng_state, cb.rng_state);
     let log = gsd::train::log::read_log(&b.join("log.jsonl")).unwrap();
-    assert!(log
-        .iter()
-        .all(|r| r.depth_loss.is_some() && r.drop_rate.is_some() && r.binocular_loss.is_some()));
+    assert!(log.iter().all(|r| r.depth_loss.is_some()
+        && r.field("drop_rate").is_some()
+        && r.field("binocular_loss").is_some()));
     let straight = gsd::train::log::read_log(&a.join("log.jsonl")).unwrap();
     let strip = |v: &[LogRecord]| {
         v.iter()

@@ -2,6 +2,7 @@
 //! `configs/NAME.json`, single-value overrides from the command line.
 
 pub use super::densify::DensifyConfig;
+use super::section::{Section, Sections};
 use crate::loss::depth::{DepthLossConfig, DepthSpace, MonoDepth};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -64,9 +65,11 @@ pub const PRESETS: [(&str, &str); 16] = [
 ];
 
 /// Every hyper-parameter of a run. Missing keys take the 3DGS defaults; unknown keys are errors
-/// (a typo must not silently train with a default).
+/// (a typo must not silently train with a default): [`Sections`] refuses every top-level key
+/// that is neither a field nor a registered section (serde's `deny_unknown_fields` does not
+/// combine with its `flatten`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(default)]
 pub struct TrainConfig {
     /// Label of the method in result tables.
     pub method: String,
@@ -114,12 +117,11 @@ pub struct TrainConfig {
     pub checkpoint_keep: u32,
     /// Depth correlation loss against monocular depth maps (off by default).
     pub depth: DepthConfig,
-    /// DropGaussian (off by default).
-    pub drop: DropConfig,
-    /// Binocular3DGS's opacity decay (off by default).
-    pub opacity_decay: OpacityDecayConfig,
-    /// Binocular3DGS's binocular consistency loss (off by default).
-    pub binocular: BinocularConfig,
+    /// The regularisers' own sections ([`super::section`]): DropGaussian (`drop`),
+    /// Binocular3DGS's opacity decay (`opacity_decay`) and binocular consistency loss
+    /// (`binocular`), all off by default.
+    #[serde(flatten)]
+    pub sections: Sections,
     /// The GSD prior (off by default; the `*_gsd` presets turn it on).
     pub gsd: super::gsd::GsdConfig,
 }
@@ -151,78 +153,6 @@ pub struct DepthConfig {
     pub dpt_size: u32,
 }
 
-/// DropGaussian (Park et al., CVPR 2025): each training render drops every Gaussian with
-/// probability p and scales the kept ones' opacity by 1/(1 − p); evaluation and `gsd render`
-/// never drop. The mask is a hash of (seed, step, Gaussian index), so runs are reproducible.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DropConfig {
-    /// Largest p, in [0, 1) (0 = off; the paper uses 0.1).
-    pub rate: f32,
-    /// "constant" (p = rate from step 1) or "linear" (p = rate·min(step / ramp_until, 1)).
-    pub schedule: DropSchedule,
-    /// Step at which the linear schedule reaches `rate`; null = the run's `iters`.
-    pub ramp_until: Option<u32>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DropSchedule {
-    Constant,
-    Linear,
-}
-
-/// Opacity decay (Binocular3DGS, Han et al. 2024): after the optimiser step of every step
-/// from < step < until of the densify config, opacity ← `factor`·opacity (in [0, 1], i.e.
-/// logit ← logit(sigmoid(logit)·factor)); Adam's moments are kept.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct OpacityDecayConfig {
-    /// In (0, 1]; 1 = off (Binocular3DGS uses 0.995).
-    pub factor: f32,
-}
-
-/// Binocular consistency (Binocular3DGS, Han et al. 2024; [`crate::loss::binocular`]): at
-/// every step from `from_step` the train camera is moved by b = `max_shift`·extent·u (u uniform
-/// in [−1, 1], seeded) along its own x axis and rendered there; that render, warped back into
-/// the train view with the disparity f_x·b / D of the train view's rendered depth D, is compared
-/// (L1) with the train image. Total loss += `weight`·L_bino. It costs a second render and
-/// backward per step; the shifted render does not feed the densification statistics.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct BinocularConfig {
-    /// λ_bino (0 = off).
-    pub weight: f32,
-    /// Largest shift, in units of the scene extent.
-    pub max_shift: f32,
-    /// First step (1-based) with the loss.
-    pub from_step: u32,
-    /// Pixels of the train view with alpha at or below this are left out.
-    pub alpha_min: f32,
-    /// Treat the shifted render as a fixed second view: no gradient (and no second backward)
-    /// through it, so the loss can only act on the train view's depth and alpha.
-    pub detach_shifted: bool,
-}
-
-impl Default for BinocularConfig {
-    fn default() -> Self {
-        BinocularConfig {
-            weight: 0.0,
-            max_shift: 0.2,
-            from_step: 1,
-            alpha_min: 0.5,
-            detach_shifted: false,
-        }
-    }
-}
-
-impl BinocularConfig {
-    /// Whether the loss acts at step `it`.
-    pub fn active(&self, it: u32) -> bool {
-        self.weight > 0.0 && it >= self.from_step
-    }
-}
-
 impl Default for DepthConfig {
     fn default() -> Self {
         DepthConfig {
@@ -234,22 +164,6 @@ impl Default for DepthConfig {
             maps: None,
             dpt_size: 384,
         }
-    }
-}
-
-impl Default for DropConfig {
-    fn default() -> Self {
-        DropConfig {
-            rate: 0.0,
-            schedule: DropSchedule::Constant,
-            ramp_until: None,
-        }
-    }
-}
-
-impl Default for OpacityDecayConfig {
-    fn default() -> Self {
-        OpacityDecayConfig { factor: 1.0 }
     }
 }
 
@@ -266,19 +180,6 @@ impl DepthConfig {
             alpha_min: self.alpha_min,
             mono: self.mono,
             weight: self.weight,
-        }
-    }
-}
-
-impl DropConfig {
-    /// The drop probability at step `it` (1-based) of an `iters`-step run.
-    pub fn rate_at(&self, it: u32, iters: u32) -> f32 {
-        match self.schedule {
-            DropSchedule::Constant => self.rate,
-            DropSchedule::Linear => {
-                let until = self.ramp_until.unwrap_or(iters).max(1);
-                self.rate * (it.min(until) as f32 / until as f32)
-            }
         }
     }
 }
@@ -327,9 +228,7 @@ impl Default for TrainConfig {
             checkpoint_every: 1000,
             checkpoint_keep: 2,
             depth: DepthConfig::default(),
-            drop: DropConfig::default(),
-            opacity_decay: OpacityDecayConfig::default(),
-            binocular: BinocularConfig::default(),
+            sections: Sections::default(),
             gsd: Default::default(),
         }
     }
@@ -406,6 +305,16 @@ impl TrainConfig {
         *slot = new;
         *self = from_value(value).with_context(|| format!("--set {assignment:?}"))?;
         Ok(())
+    }
+
+    /// A regulariser's own section ([`super::section`]).
+    pub fn section<T: Section>(&self) -> &T {
+        self.sections.get()
+    }
+
+    /// A regulariser's own section, to change.
+    pub fn section_mut<T: Section>(&mut self) -> &mut T {
+        self.sections.get_mut()
     }
 
     /// The step densification stops at.
@@ -491,26 +400,9 @@ impl TrainConfig {
                 ClosedOpen(0.0, 1.0),
             ),
             Check::new("depth.dpt_size", self.depth.dpt_size, Closed(32.0, 4096.0)),
-            Check::new("drop.rate", self.drop.rate, ClosedOpen(0.0, 1.0)),
-            Check::new(
-                "opacity_decay.factor",
-                self.opacity_decay.factor,
-                OpenClosed(0.0, 1.0),
-            ),
-            Check::new("binocular.weight", self.binocular.weight, AtLeast(0.0)),
-            Check::new("binocular.max_shift", self.binocular.max_shift, Above(0.0)),
-            Check::new(
-                "binocular.from_step",
-                self.binocular.from_step,
-                Closed(0.0, iters),
-            ),
-            Check::new(
-                "binocular.alpha_min",
-                self.binocular.alpha_min,
-                ClosedOpen(0.0, 1.0),
-            ),
         ];
         c.extend(self.gsd_ranges());
+        c.extend(self.sections.checks(self.iters));
         for (i, &b) in self.background.iter().enumerate() {
             c.push(Check::new(BACKGROUND_KEYS[i], b, Closed(0.0, 1.0)));
         }
@@ -522,9 +414,6 @@ impl TrainConfig {
         }
         if let Some(m) = d.max_screen_size {
             c.push(Check::new("densify.max_screen_size", m, Above(0.0)));
-        }
-        if let Some(r) = self.drop.ramp_until {
-            c.push(Check::new("drop.ramp_until", r, Closed(1.0, iters)));
         }
         c
     }
@@ -596,7 +485,7 @@ const BACKGROUND_KEYS: [&str; 3] = ["background[0]", "background[1]", "backgroun
 
 /// The valid values of a numeric setting (all finite).
 #[derive(Debug, Clone, Copy)]
-enum Range {
+pub enum Range {
     AtLeast(f64),
     Above(f64),
     Closed(f64, f64),
@@ -635,7 +524,7 @@ impl std::fmt::Display for Range {
 }
 
 /// One setting's value against its range; `shown` is the value as its own type prints it.
-struct Check {
+pub struct Check {
     key: &'static str,
     value: f64,
     shown: String,
@@ -643,7 +532,7 @@ struct Check {
 }
 
 impl Check {
-    fn new<T: Into<f64> + std::fmt::Display + Copy>(
+    pub fn new<T: Into<f64> + std::fmt::Display + Copy>(
         key: &'static str,
         v: T,
         range: Range,

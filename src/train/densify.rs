@@ -11,7 +11,7 @@
 
 use super::adam::{Adam, Moments};
 use super::config::TrainConfig;
-use super::strategy::{HookCtx, Params, Strategy};
+use super::strategy::{HookCtx, Params, Strategy, StrategyDef};
 use super::trainer::every;
 use crate::gpu::layout::host_struct;
 use crate::gpu::{dispatch, Gpu};
@@ -479,6 +479,13 @@ pub struct Densify {
     /// What the last densification did, for the progress output.
     last: Option<(u32, DensifyReport)>,
 }
+
+/// Its registration: its settings are the config's own `densify` field (the trainer and
+/// opacity decay read its window too).
+pub const STRATEGY: StrategyDef = StrategyDef {
+    make,
+    section: None,
+};
 
 /// On when the config's `densify.enabled` is.
 pub fn make(cfg: &TrainConfig) -> Option<Box<dyn Strategy>> {

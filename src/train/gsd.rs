@@ -11,7 +11,7 @@
 //! conditioning, y^j's DPT depth) is cached.
 
 use super::log::LogRecord;
-use super::objective::{Objective, Setup, StepCtx, StepInfo};
+use super::objective::{Objective, ObjectiveDef, Setup, StepCtx, StepInfo};
 use crate::gpu::Gpu;
 use crate::nn::{Ctx, Tensor};
 use crate::prior::backend::{
@@ -495,6 +495,13 @@ fn stream(seed: u64, step: u64, purpose: u64) -> Rng {
     let a = r.next_u64();
     Rng::new(a ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
+
+/// Its registration: its settings are the config's own `gsd` field (the command line's
+/// `--prior`, `--backend` and `--oracle` set it).
+pub const OBJECTIVE: ObjectiveDef = ObjectiveDef {
+    make,
+    section: None,
+};
 
 /// In the run when `gsd.enabled` (its networks load here).
 pub fn make(s: &Setup) -> Result<Option<Box<dyn Objective>>> {

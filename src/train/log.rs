@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
 
@@ -24,13 +25,6 @@ pub struct LogRecord {
     /// the total L_rgb + λ_depth·L_depth.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_loss: Option<f32>,
-    /// L_bino (binocular consistency, unweighted) at steps with it on; `loss` includes
-    /// λ_bino·L_bino.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub binocular_loss: Option<f32>,
-    /// DropGaussian's drop probability at this step, when dropping.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub drop_rate: Option<f32>,
     /// The GSD prior's terms at steps with it on (`loss` includes its λ_depth·L_depth).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gsd: Option<super::gsd::GsdLog>,
@@ -39,6 +33,23 @@ pub struct LogRecord {
     pub test_psnr: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub test_ssim: Option<f64>,
+    /// The fields of the regularisers with their own config section ([`super::section`]),
+    /// by name, as their `record` sets them ([`Self::set`]; each owner's docs say what its
+    /// fields mean).
+    #[serde(flatten)]
+    pub fields: BTreeMap<String, f32>,
+}
+
+impl LogRecord {
+    /// Sets a regulariser's log field.
+    pub fn set(&mut self, name: &str, value: f32) {
+        self.fields.insert(name.to_string(), value);
+    }
+
+    /// A regulariser's log field, when this record has it.
+    pub fn field(&self, name: &str) -> Option<f32> {
+        self.fields.get(name).copied()
+    }
 }
 
 /// Appends records to `log.jsonl`.

@@ -2,6 +2,7 @@
 //! and logs.
 
 pub mod adam;
+pub mod binocular;
 pub mod checkpoint;
 pub mod config;
 pub mod densify;
@@ -17,6 +18,7 @@ pub mod opacity_decay;
 pub mod progress;
 pub mod regularise;
 pub mod run;
+pub mod section;
 pub mod signals;
 pub mod strategy;
 pub mod trainer;

@@ -14,13 +14,14 @@
 //!
 //! The photometric loss is the trainer's own (it owns the train view's `v_img`); every other
 //! objective is made by one line of [`OBJECTIVES`]: adding one is its file (its `impl
-//! Objective`, a `make` function and the log fields its `record` fills), its config section
-//! and that line.
+//! Objective`, its config section ([`super::section`]), its [`ObjectiveDef`], and the log
+//! fields its `record` sets with [`LogRecord::set`]) and that line.
 
 use super::config::TrainConfig;
 use super::log::LogRecord;
 use super::regularise::Regularisers;
-use super::{gsd, objectives};
+use super::section::SectionDef;
+use super::{binocular, gsd, objectives};
 use crate::gpu::Gpu;
 pub use crate::prior::mono_depth::MonoMap;
 use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
@@ -106,19 +107,22 @@ pub struct Setup<'a> {
 /// Makes an objective from the config (`None`: the config leaves it out of the run).
 pub type MakeObjective = fn(&Setup) -> Result<Option<Box<dyn Objective>>>;
 
+/// An objective's registration: how it is made, and the config section it owns, if any
+/// ([`super::section`]).
+pub struct ObjectiveDef {
+    pub make: MakeObjective,
+    pub section: Option<SectionDef>,
+}
+
 /// The objectives after the photometric loss, in the order they act: depth correlation,
 /// binocular consistency, then (when on) the GSD prior, whose networks load here.
-pub const OBJECTIVES: &[MakeObjective] = &[
-    objectives::make_depth,
-    objectives::make_binocular,
-    gsd::make,
-];
+pub const OBJECTIVES: &[ObjectiveDef] = &[objectives::DEPTH, binocular::OBJECTIVE, gsd::OBJECTIVE];
 
 /// The objectives of a run, in [`OBJECTIVES`] order.
 pub fn objectives(s: &Setup) -> Result<Vec<Box<dyn Objective>>> {
     let mut v = Vec::new();
-    for make in OBJECTIVES {
-        v.extend(make(s)?);
+    for def in OBJECTIVES {
+        v.extend((def.make)(s)?);
     }
     Ok(v)
 }

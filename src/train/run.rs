@@ -336,10 +336,11 @@ pub fn attach_mono_depth(trainer: &mut Trainer, out: &Path, resumed: bool) -> Re
     trainer.set_mono_depth(&maps)
 }
 
-/// The config as it acts: `densify.until` and `drop.ramp_until` resolved.
+/// The config as it acts: `densify.until` and the sections' own defaults that depend on the
+/// schedule (`drop.ramp_until`) resolved.
 fn effective_config(cfg: &TrainConfig) -> TrainConfig {
     let mut c = cfg.clone();
     c.densify.until = Some(cfg.densify_until());
-    c.drop.ramp_until = Some(cfg.drop.ramp_until.unwrap_or(cfg.iters));
+    c.sections.resolve(cfg.iters);
     c
 }

@@ -10,13 +10,14 @@
 //!    the step counts as done: densification changes the number of Gaussians here.
 //!
 //! [`Strategy::record`] adds its log fields at measured steps; [`Strategy::take_note`] gives
-//! a line for the progress output. Adding one: a file with its `impl Strategy` and a `make`
-//! function, and its line in [`STRATEGIES`].
+//! a line for the progress output. Adding one: a file with its `impl Strategy`, its config
+//! section ([`super::section`]) and its [`StrategyDef`], and that def's line in [`STRATEGIES`].
 
 use super::adam::Adam;
 use super::config::TrainConfig;
 use super::log::LogRecord;
 use super::regularise::Regularisers;
+use super::section::SectionDef;
 use super::{densify, drop_gaussian, opacity_decay};
 use crate::gpu::Gpu;
 use crate::render::raster::{GpuGrads, GpuSplats};
@@ -86,10 +87,21 @@ pub trait Strategy {
 /// Makes a strategy from the config when the config turns it on.
 pub type MakeStrategy = fn(&TrainConfig) -> Option<Box<dyn Strategy>>;
 
+/// A strategy's registration: how it is made, and the config section it owns, if any
+/// ([`super::section`]; densification's settings are the trainer's own).
+pub struct StrategyDef {
+    pub make: MakeStrategy,
+    pub section: Option<SectionDef>,
+}
+
 /// Every strategy, in the order the step calls them.
-pub const STRATEGIES: &[MakeStrategy] = &[drop_gaussian::make, opacity_decay::make, densify::make];
+pub const STRATEGIES: &[StrategyDef] = &[
+    drop_gaussian::STRATEGY,
+    opacity_decay::STRATEGY,
+    densify::STRATEGY,
+];
 
 /// The strategies `cfg` turns on, in [`STRATEGIES`] order.
 pub fn strategies(cfg: &TrainConfig) -> Vec<Box<dyn Strategy>> {
-    STRATEGIES.iter().filter_map(|make| make(cfg)).collect()
+    STRATEGIES.iter().filter_map(|d| (d.make)(cfg)).collect()
 }
