@@ -97,7 +97,7 @@ fn export_round_trips_through_ply() {
 fn eval_writes_metrics_and_a_table() {
     let (dir, _) = run();
     let gpu = common::gpu();
-    let m = gsd::eval::evaluate_run(&gpu, dir).unwrap();
+    let m = gsd::train::evaluate::evaluate_run(&gpu, dir).unwrap();
     assert_eq!(m.images.len(), 3, "synthetic test views: 0, 8, 16");
     assert_eq!(m.views, "3");
     assert!(m.lpips.is_none());

@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 
 const ITERS: u32 = 40;
 
-fn at(step: Option<u32>, train_views: bool) -> gsd::eval::EvalTarget {
-    gsd::eval::EvalTarget { step, train_views }
+fn at(step: Option<u32>, train_views: bool) -> gsd::train::evaluate::EvalTarget {
+    gsd::train::evaluate::EvalTarget { step, train_views }
 }
 
 fn train(gpu: &Gpu, dir: &Path, test_every: u32) {
@@ -80,7 +80,7 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
     // test steps are logged even off the log_every grid (25)
     assert_eq!(tested, vec![20, 40]);
     let last = log_b.iter().find(|r| r.step == ITERS).unwrap();
-    let m = gsd::eval::metrics::evaluate_run(&gpu, &b).unwrap();
+    let m = gsd::train::evaluate::evaluate_run(&gpu, &b).unwrap();
     assert_eq!(m.step, ITERS);
     assert!(
         (last.test_psnr.unwrap() - m.psnr).abs() < 1e-9,
@@ -92,12 +92,14 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
 
     // `gsd eval --step 20` evaluates that checkpoint, beside the latest one's results
     let mid = log_b.iter().find(|r| r.step == 20).unwrap();
-    let m20 = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(Some(20), false)).unwrap();
+    let m20 =
+        gsd::train::evaluate::evaluate_run_with(&gpu, &b, None, &at(Some(20), false)).unwrap();
     assert_eq!(m20.step, 20);
     assert!((mid.test_psnr.unwrap() - m20.psnr).abs() < 1e-9);
     assert!(b.join("metrics_000020.json").is_file() && b.join("eval_000020").is_dir());
     assert_eq!(gsd::eval::read_metrics(&b).unwrap().step, ITERS);
-    let err = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(Some(30), false)).unwrap_err();
+    let err =
+        gsd::train::evaluate::evaluate_run_with(&gpu, &b, None, &at(Some(30), false)).unwrap_err();
     assert!(
         format!("{err:#}").contains("no checkpoint of step 30"),
         "{err:#}"
@@ -110,7 +112,7 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
     };
     let scene = folder::load_scene(&gpu, &run, &TrainConfig::preset("synthetic").unwrap());
     let split = folder::split(&scene.unwrap(), &run).unwrap();
-    let mt = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(None, true)).unwrap();
+    let mt = gsd::train::evaluate::evaluate_run_with(&gpu, &b, None, &at(None, true)).unwrap();
     assert!(mt.train_views && !m.train_views);
     let seen: Vec<usize> = mt.images.iter().map(|im| im.view).collect();
     assert_eq!(seen, split.train);
@@ -123,7 +125,8 @@ fn logged_test_metrics_match_eval_and_change_nothing() {
         (stored.psnr - m.psnr).abs() < 1e-12,
         "test results untouched"
     );
-    let mt20 = gsd::eval::evaluate_run_with(&gpu, &b, None, &at(Some(20), true)).unwrap();
+    let mt20 =
+        gsd::train::evaluate::evaluate_run_with(&gpu, &b, None, &at(Some(20), true)).unwrap();
     assert_eq!((mt20.step, mt20.train_views), (20, true));
     assert!(b.join("metrics_train_000020.json").is_file());
     let _ = std::fs::remove_dir_all(&base);
@@ -146,11 +149,11 @@ fn test_metrics_at_a_densification_step_precede_it() {
         cb.splats.len(),
         "step 10 densified run a only"
     );
-    let target = gsd::eval::EvalTarget {
+    let target = gsd::train::evaluate::EvalTarget {
         step: Some(10),
         train_views: false,
     };
-    let before = gsd::eval::evaluate_run_with(&gpu, &b, None, &target).unwrap();
+    let before = gsd::train::evaluate::evaluate_run_with(&gpu, &b, None, &target).unwrap();
     assert!(
         (at10.test_psnr.unwrap() - before.psnr).abs() < 1e-9,
         "{:?} vs {}",

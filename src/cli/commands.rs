@@ -10,6 +10,7 @@ use crate::render::{Camera, RenderSettings};
 use crate::scene::{self, SceneFormat};
 use crate::train::checkpoint::RunInfo;
 use crate::train::config::{TrainConfig, PRESETS};
+use crate::train::evaluate;
 use crate::train::folder;
 use crate::train::run::{self, TrainOptions};
 use crate::train::signals;
@@ -222,7 +223,7 @@ pub fn eval(adapter: Option<&str>, a: &EvalArgs) -> Result<()> {
             bail!("gsd eval --masks {}: no such folder", m.display());
         }
     }
-    let target = eval::EvalTarget {
+    let target = evaluate::EvalTarget {
         step: a.step,
         train_views: a.train_views,
     };
@@ -248,8 +249,13 @@ pub fn eval(adapter: Option<&str>, a: &EvalArgs) -> Result<()> {
                 if let (Some(w), None) = (&a.lpips_weights, &lpips) {
                     lpips = Some(eval::LpipsScorer::new(g.clone(), a.lpips.into(), w)?);
                 }
-                let m =
-                    eval::evaluate_run_masked(&g, d, lpips.as_ref(), &target, a.masks.as_deref())?;
+                let m = evaluate::evaluate_run_masked(
+                    &g,
+                    d,
+                    lpips.as_ref(),
+                    &target,
+                    a.masks.as_deref(),
+                )?;
                 println!("{}:", d.display());
                 println!("{}", eval::metrics::summary(&m));
                 m
@@ -287,8 +293,8 @@ fn eval_table(adapter: Option<&str>, a: &EvalArgs, jobs: &Path) -> Result<()> {
             if lpips.is_none() {
                 lpips = Some(eval::LpipsScorer::new(g.clone(), net, w)?);
             }
-            let target = eval::EvalTarget::default();
-            outcome = match eval::evaluate_run_with(&g, &job.run, lpips.as_ref(), &target) {
+            let target = evaluate::EvalTarget::default();
+            outcome = match evaluate::evaluate_run_with(&g, &job.run, lpips.as_ref(), &target) {
                 Ok(m) => Outcome::Done(Box::new(m)),
                 Err(e) => Outcome::Missing(format!("evaluating with LPIPS failed: {e:#}")),
             };

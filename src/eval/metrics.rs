@@ -1,5 +1,7 @@
-//! `gsd eval --run DIR`: renders the split's test views from the run's latest checkpoint, saves
-//! prediction and ground truth PNGs side by side, and writes `metrics.json`.
+//! What `gsd eval --run DIR` measures: each view rendered from the run's checkpoint and scored
+//! (PSNR, SSIM, LPIPS, the synthetic scene's depth error), prediction and ground truth saved
+//! as PNGs, and the contents of `metrics.json` (the run folder's side, which checkpoint and
+//! where the files go, is [`crate::train::evaluate`]).
 
 use super::lpips::LpipsScorer;
 pub use crate::eval::score::{composite_on_white, Score};
@@ -8,8 +10,7 @@ use crate::gpu::Gpu;
 use crate::loss::{psnr, ssim_skimage};
 use crate::render::raster::{GpuSplats, Rasterizer};
 use crate::render::RenderSettings;
-use crate::scene::{SceneFormat, View};
-use crate::train::folder::{load_scene, read_run, read_run_splats, split, write_json};
+use crate::scene::{Scene, SceneFormat, View};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -67,110 +68,87 @@ pub struct Metrics {
     pub images: Vec<ImageMetrics>,
 }
 
-/// Evaluates the run in `dir`; renders go to `dir/eval/`, metrics to `dir/metrics.json`.
-pub fn evaluate_run(gpu: &Gpu, dir: &Path) -> Result<Metrics> {
-    evaluate_run_with(gpu, dir, None, &EvalTarget::default())
-}
-
-/// Which checkpoint and which views `gsd eval` evaluates.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct EvalTarget {
-    /// The checkpoint of this step; `None` = the latest.
-    pub step: Option<u32>,
-    /// The split's train views instead of its test views: how well the model fits what it
-    /// was trained on (a test/train gap is overfitting; a low train PSNR is a fitting problem).
+/// The run's side of `metrics.json`: what was trained and which checkpoint was scored.
+pub struct RunFields {
+    pub method: String,
+    pub dataset: String,
+    pub scene: String,
+    pub views: String,
+    pub step: u32,
+    pub gaussians: u32,
     pub train_views: bool,
 }
 
-impl EvalTarget {
-    /// `eval[_train][_STEP]/` and `metrics[_train][_STEP].json` in `dir`: the latest
-    /// checkpoint's test-view results are `eval/` and `metrics.json`.
-    pub fn paths(&self, dir: &Path) -> (PathBuf, PathBuf) {
-        let mut tag = String::new();
-        if self.train_views {
-            tag.push_str("_train");
+impl Metrics {
+    /// `images`' means under the run's fields; `lpips_net` names the LPIPS trunk when the
+    /// images were scored with it.
+    pub fn new(
+        run: RunFields,
+        images: Vec<ImageMetrics>,
+        masked: bool,
+        lpips_net: Option<String>,
+    ) -> Metrics {
+        let n = images.len() as f64;
+        let mean = |f: &dyn Fn(&ImageMetrics) -> f64| images.iter().map(f).sum::<f64>() / n;
+        Metrics {
+            method: run.method,
+            dataset: run.dataset,
+            scene: run.scene,
+            views: run.views,
+            step: run.step,
+            gaussians: run.gaussians,
+            masked,
+            psnr: mean(&|m| m.psnr),
+            ssim: mean(&|m| m.ssim),
+            lpips: lpips_net
+                .as_ref()
+                .map(|_| mean(&|m| m.lpips.unwrap_or(0.0))),
+            lpips_net,
+            depth_error: mean_depth_error(&images),
+            train_views: run.train_views,
+            images,
         }
-        if let Some(s) = self.step {
-            tag.push_str(&format!("_{s:06}"));
-        }
-        (
-            dir.join(format!("eval{tag}")),
-            dir.join(format!("metrics{tag}.json")),
-        )
     }
 }
 
-/// [`evaluate_run`], with LPIPS per image when `lpips` is given, of the checkpoint and views
-/// `target` names (output paths: [`EvalTarget::paths`]).
-pub fn evaluate_run_with(
-    gpu: &Gpu,
-    dir: &Path,
-    lpips: Option<&LpipsScorer>,
-    target: &EvalTarget,
-) -> Result<Metrics> {
-    evaluate_run_masked(gpu, dir, lpips, target, None)
+/// What [`score_views`] scores: these views of the scene, rendered with these settings.
+pub struct ViewScoring<'a> {
+    pub scene: &'a Scene,
+    pub views: &'a [usize],
+    pub settings: &'a RenderSettings,
+    /// LPIPS per image, when given.
+    pub lpips: Option<&'a LpipsScorer>,
+    /// `gsd eval --masks DIR`: the views are scored with the object masks of that folder
+    /// ([`load_mask`]); without it with the scene's own masks when it is a DTU scan that has
+    /// them (its `mask/` folder), otherwise on the full images.
+    pub masks: Option<&'a Path>,
+    /// The synthetic scene's seed: its true depth is rendered and the depth error scored.
+    pub synthetic_seed: Option<u64>,
+    /// Where each view's prediction and ground truth PNGs go.
+    pub out_dir: &'a Path,
 }
 
-/// [`evaluate_run_with`]; with `masks` (`gsd eval --masks DIR`) the views are scored with the
-/// object masks of that folder ([`load_mask`]), otherwise with the scene's own masks when it
-/// is a DTU scan that has them (its `mask/` folder), otherwise on the full images.
-pub fn evaluate_run_masked(
+/// Renders and scores the views of `s` from `gs`: each image's metrics, and whether every
+/// view was scored with its mask.
+pub fn score_views(
     gpu: &Gpu,
-    dir: &Path,
-    lpips: Option<&LpipsScorer>,
-    target: &EvalTarget,
-    masks: Option<&Path>,
-) -> Result<Metrics> {
-    let (run, cfg) = read_run(dir)?;
-    // it writes eval/ and metrics.json into the run folder: not while a run trains there
-    let _lock = crate::train::lock::RunLock::acquire(dir)?;
-    let (ckpt, ckpt_path) = match target.step {
-        None => read_run_splats(dir)?,
-        Some(s) => {
-            let p = crate::train::checkpoint::checkpoint_path(dir, s);
-            anyhow::ensure!(
-                p.is_file(),
-                "{}: no checkpoint of step {s} ({} is missing)",
-                dir.display(),
-                p.display()
-            );
-            (crate::train::checkpoint::load(&p)?, p)
-        }
-    };
-    let scene = load_scene(gpu, &run, &cfg)?;
-    let split = split(&scene, &run)?;
-    let (views, which) = match target.train_views {
-        true => (&split.train, "train"),
-        false => (&split.test, "test"),
-    };
-    anyhow::ensure!(
-        !views.is_empty(),
-        "scene {} has no {which} views",
-        scene.name
-    );
-    let gs = GpuSplats::upload(gpu, &ckpt.splats)
-        .with_context(|| format!("uploading {}", ckpt_path.display()))?;
+    gs: &GpuSplats,
+    s: &ViewScoring,
+) -> Result<(Vec<ImageMetrics>, bool)> {
     let rast = Rasterizer::new(gpu);
-    let every = cfg.sh_increase_every.max(1);
-    let settings = RenderSettings {
-        sh_degree: (ckpt.step / every).min(cfg.sh_degree),
-        background: cfg.background,
-        ..Default::default()
-    };
-    let (out_dir, metrics_path) = target.paths(dir);
     let mut images = Vec::new();
     let mut masked = true;
-    for &i in views {
-        let view = &scene.views[i];
+    for &i in s.views {
+        let view = &s.scene.views[i];
         let cam = view.camera;
         let (w, h) = (cam.width, cam.height);
-        let mask = match masks {
+        let mask = match s.masks {
             Some(d) => Some(load_mask(d, view, i)?),
-            None if scene.format == SceneFormat::Dtu => view.mask.clone(),
+            None if s.scene.format == SceneFormat::Dtu => view.mask.clone(),
             None => None,
         };
         masked &= mask.is_some();
-        let mut r = render_test_view(gpu, &rast, &gs, view, &settings)?;
+        let mut r = render_test_view(gpu, &rast, gs, view, s.settings)?;
         let score = match &mask {
             Some(m) => score_masked(&r.pred, &r.gt, m, w as usize, h as usize)
                 .with_context(|| format!("masked metrics of {}", view.name))?,
@@ -185,51 +163,34 @@ pub fn evaluate_run_masked(
             r.gt = composite_on_white(&r.gt, m);
         }
         let (pred, gt) = (&r.pred, &r.gt);
-        let depth_error = match scene.format {
-            SceneFormat::Synthetic => {
-                let seed = crate::scene::synthetic_seed(&run.scene)?;
+        let depth_error = match s.synthetic_seed {
+            Some(seed) => {
                 let truth = crate::scene::synthetic::render_depth(gpu, seed, &cam)?;
                 depth_error_of(&r.rgba, &r.wz, &truth)
             }
-            _ => None,
+            None => None,
         };
         let stem = Path::new(&view.name)
             .file_stem()
             .map(|s| s.to_string_lossy().to_string())
             .unwrap_or_else(|| format!("view{i}"));
-        crate::render::image::save_rgb(&out_dir.join(format!("{stem}_pred.png")), pred, w, h, 3)?;
-        crate::render::image::save_rgb(&out_dir.join(format!("{stem}_gt.png")), gt, w, h, 3)?;
+        let out = s.out_dir;
+        crate::render::image::save_rgb(&out.join(format!("{stem}_pred.png")), pred, w, h, 3)?;
+        crate::render::image::save_rgb(&out.join(format!("{stem}_gt.png")), gt, w, h, 3)?;
         images.push(ImageMetrics {
             view: i,
             name: view.name.clone(),
             psnr: score.psnr,
             ssim: score.ssim,
-            lpips: lpips
+            lpips: s
+                .lpips
                 .map(|l| l.score(pred, gt, w as usize, h as usize))
                 .transpose()
                 .with_context(|| format!("LPIPS of {}", view.name))?,
             depth_error,
         });
     }
-    let n = images.len() as f64;
-    let metrics = Metrics {
-        method: cfg.method.clone(),
-        dataset: cfg.dataset.clone(),
-        scene: scene.name.clone(),
-        views: run.views.clone(),
-        step: ckpt.step,
-        gaussians: ckpt.splats.len() as u32,
-        masked,
-        psnr: images.iter().map(|m| m.psnr).sum::<f64>() / n,
-        ssim: images.iter().map(|m| m.ssim).sum::<f64>() / n,
-        lpips: lpips.map(|_| images.iter().filter_map(|m| m.lpips).sum::<f64>() / n),
-        lpips_net: lpips.map(|l| l.net().name().to_string()),
-        depth_error: mean_depth_error(&images),
-        train_views: target.train_views,
-        images,
-    };
-    write_json(&metrics_path, &metrics)?;
-    Ok(metrics)
+    Ok((images, masked))
 }
 
 /// [`ImageMetrics::depth_error`] of one render (`rgba`, `wz` = Σwz) against `truth` (0 = empty).

@@ -121,7 +121,7 @@ fn pick_adapter(adapters: Vec<wgpu::Adapter>, wanted: Option<&str>) -> Result<wg
 
 impl Gpu {
     /// Another handle on the same adapter, device and queue (buffers are shared; the shader
-    /// and pipeline caches start empty), e.g. for an nn [`Ctx`](crate::nn::Ctx), which owns
+    /// and pipeline caches start empty), e.g. for a tensor context (nn::Ctx), which owns
     /// an `Arc<Gpu>`, next to a trainer that borrows this one.
     pub fn share(&self) -> Gpu {
         Gpu {

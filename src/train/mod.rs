@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod densify;
 pub mod drop_gaussian;
+pub mod evaluate;
 pub mod finite;
 pub mod folder;
 pub mod gsd;
