@@ -535,6 +535,8 @@ const RANGES: &[(&str, &str, &str, &str)] = &[
     ("drop.rate", "1", "in [0, 1)", "0.2"),
     ("drop.ramp_until", "0", "in [1, 10000]", "2000"),
     ("opacity_decay.factor", "0", "in (0, 1]", "0.9"),
+    ("param_reg.opacity", "-0.1", "≥ 0", "0.01"),
+    ("param_reg.scale", "-1", "≥ 0", "0.01"),
     ("binocular.weight", "-1", "≥ 0", "0.5"),
     ("binocular.max_shift", "0", "> 0", "0.1"),
     ("binocular.from_step", "10001", "in [0, 10000]", "2000"),

@@ -16,6 +16,7 @@ pub mod log;
 pub mod objective;
 pub mod objectives;
 pub mod opacity_decay;
+pub mod param_reg;
 pub mod progress;
 pub mod regularise;
 pub mod run;

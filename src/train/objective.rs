@@ -21,7 +21,7 @@ use super::config::TrainConfig;
 use super::log::LogRecord;
 use super::regularise::Regularisers;
 use super::section::SectionDef;
-use super::{binocular, gsd, objectives};
+use super::{binocular, gsd, objectives, param_reg};
 use crate::gpu::Gpu;
 pub use crate::prior::mono_depth::MonoMap;
 use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
@@ -115,8 +115,14 @@ pub struct ObjectiveDef {
 }
 
 /// The objectives after the photometric loss, in the order they act: depth correlation,
-/// binocular consistency, then (when on) the GSD prior, whose networks load here.
-pub const OBJECTIVES: &[ObjectiveDef] = &[objectives::DEPTH, binocular::OBJECTIVE, gsd::OBJECTIVE];
+/// binocular consistency, gsplat's parameter regularisers, then (when on) the GSD prior,
+/// whose networks load here.
+pub const OBJECTIVES: &[ObjectiveDef] = &[
+    objectives::DEPTH,
+    binocular::OBJECTIVE,
+    param_reg::OBJECTIVE,
+    gsd::OBJECTIVE,
+];
 
 /// The objectives of a run, in [`OBJECTIVES`] order.
 pub fn objectives(s: &Setup) -> Result<Vec<Box<dyn Objective>>> {
