@@ -21,7 +21,6 @@ use super::config::TrainConfig;
 use super::log::LogRecord;
 use super::regularise::Regularisers;
 use super::section::SectionDef;
-use super::{binocular, gsd, objectives, param_reg};
 use crate::gpu::Gpu;
 pub use crate::prior::mono_depth::MonoMap;
 use crate::render::raster::{Frame, GpuGrads, GpuSplats, Rasterizer};
@@ -118,10 +117,10 @@ pub struct ObjectiveDef {
 /// binocular consistency, gsplat's parameter regularisers, then (when on) the GSD prior,
 /// whose networks load here.
 pub const OBJECTIVES: &[ObjectiveDef] = &[
-    objectives::DEPTH,
-    binocular::OBJECTIVE,
-    param_reg::OBJECTIVE,
-    gsd::OBJECTIVE,
+    super::objectives::DEPTH,
+    super::binocular::OBJECTIVE,
+    super::param_reg::OBJECTIVE,
+    super::gsd::OBJECTIVE,
 ];
 
 /// The objectives of a run, in [`OBJECTIVES`] order.

@@ -18,7 +18,6 @@ use super::config::TrainConfig;
 use super::log::LogRecord;
 use super::regularise::Regularisers;
 use super::section::SectionDef;
-use super::{densify, drop_gaussian, opacity_decay};
 use crate::gpu::Gpu;
 use crate::render::raster::{GpuGrads, GpuSplats};
 use anyhow::Result;
@@ -96,9 +95,9 @@ pub struct StrategyDef {
 
 /// Every strategy, in the order the step calls them.
 pub const STRATEGIES: &[StrategyDef] = &[
-    drop_gaussian::STRATEGY,
-    opacity_decay::STRATEGY,
-    densify::STRATEGY,
+    super::drop_gaussian::STRATEGY,
+    super::opacity_decay::STRATEGY,
+    super::densify::STRATEGY,
 ];
 
 /// The strategies `cfg` turns on, in [`STRATEGIES`] order.
