@@ -68,22 +68,11 @@ pub struct Metrics {
     pub images: Vec<ImageMetrics>,
 }
 
-/// The run's side of `metrics.json`: what was trained and which checkpoint was scored.
-pub struct RunFields {
-    pub method: String,
-    pub dataset: String,
-    pub scene: String,
-    pub views: String,
-    pub step: u32,
-    pub gaussians: u32,
-    pub train_views: bool,
-}
-
 impl Metrics {
-    /// `images`' means under the run's fields; `lpips_net` names the LPIPS trunk when the
-    /// images were scored with it.
-    pub fn new(
-        run: RunFields,
+    /// `images`' means; `lpips_net` names the LPIPS trunk when the images were scored with
+    /// it. The run's fields (method … gaussians, `train_views`) are left empty for the caller
+    /// to fill ([`crate::train::evaluate`]).
+    pub fn of_images(
         images: Vec<ImageMetrics>,
         masked: bool,
         lpips_net: Option<String>,
@@ -91,12 +80,12 @@ impl Metrics {
         let n = images.len() as f64;
         let mean = |f: &dyn Fn(&ImageMetrics) -> f64| images.iter().map(f).sum::<f64>() / n;
         Metrics {
-            method: run.method,
-            dataset: run.dataset,
-            scene: run.scene,
-            views: run.views,
-            step: run.step,
-            gaussians: run.gaussians,
+            method: String::new(),
+            dataset: String::new(),
+            scene: String::new(),
+            views: String::new(),
+            step: 0,
+            gaussians: 0,
             masked,
             psnr: mean(&|m| m.psnr),
             ssim: mean(&|m| m.ssim),
@@ -105,7 +94,7 @@ impl Metrics {
                 .map(|_| mean(&|m| m.lpips.unwrap_or(0.0))),
             lpips_net,
             depth_error: mean_depth_error(&images),
-            train_views: run.train_views,
+            train_views: false,
             images,
         }
     }

@@ -5,7 +5,7 @@
 use super::checkpoint;
 use super::folder::{load_scene, read_run, read_run_splats, split, write_json};
 use super::lock::RunLock;
-use crate::eval::metrics::{score_views, Metrics, RunFields, ViewScoring};
+use crate::eval::metrics::{score_views, Metrics, ViewScoring};
 use crate::eval::LpipsScorer;
 use crate::gpu::Gpu;
 use crate::render::raster::GpuSplats;
@@ -117,7 +117,8 @@ pub fn evaluate_run_masked(
         out_dir: &out_dir,
     };
     let (images, masked) = score_views(gpu, &gs, &scoring)?;
-    let fields = RunFields {
+    let lpips_net = lpips.map(|l| l.net().name().to_string());
+    let metrics = Metrics {
         method: cfg.method.clone(),
         dataset: cfg.dataset.clone(),
         scene: scene.name.clone(),
@@ -125,9 +126,8 @@ pub fn evaluate_run_masked(
         step: ckpt.step,
         gaussians: ckpt.splats.len() as u32,
         train_views: target.train_views,
+        ..Metrics::of_images(images, masked, lpips_net)
     };
-    let lpips_net = lpips.map(|l| l.net().name().to_string());
-    let metrics = Metrics::new(fields, images, masked, lpips_net);
     write_json(&metrics_path, &metrics)?;
     Ok(metrics)
 }
