@@ -221,6 +221,13 @@ pub struct TrainArgs {
     /// (exit status 75) or a crash).
     #[arg(long)]
     pub resume: bool,
+    /// Start this new run from another run's checkpoint (its step, Gaussians, optimiser and
+    /// random state) with this command's config: e.g. `--prior gsd` from a `--prior none`
+    /// run's checkpoint before the prior's from_step (it acts from step 3000 on: the
+    /// checkpoint of 2500), bit-identical to training it straight through. Scene, views and
+    /// seed must match the checkpoint's.
+    #[arg(long, value_name = "CKPT", conflicts_with = "resume")]
+    pub fork: Option<PathBuf>,
     /// End at this step with a checkpoint (the schedule stays --iters long).
     #[arg(long)]
     pub stop_after: Option<u32>,

@@ -51,6 +51,7 @@ fn options(out: &Path, config: TrainConfig, resume: bool, stop_after: Option<u32
         config,
         out: out.to_path_buf(),
         resume,
+        fork: None,
         iters: Some(ITERS),
         stop_after,
         quiet: true,

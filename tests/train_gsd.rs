@@ -109,6 +109,7 @@ fn train(dir: &Path, cfg: &TrainConfig, resume: bool, stop_after: Option<u32>) {
         config: cfg.clone(),
         out: dir.to_path_buf(),
         resume,
+        fork: None,
         iters: Some(cfg.iters),
         stop_after,
         quiet: true,

@@ -34,6 +34,7 @@ fn train(gpu: &Gpu, dir: &Path, resume: bool, stop_after: Option<u32>) {
         config: config(),
         out: dir.to_path_buf(),
         resume,
+        fork: None,
         iters: Some(ITERS),
         stop_after,
         quiet: true,

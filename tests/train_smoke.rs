@@ -30,6 +30,7 @@ fn run() -> &'static (PathBuf, TrainReport) {
             config,
             out: dir.clone(),
             resume: false,
+            fork: None,
             iters: None,
             stop_after: None,
             quiet: true,

@@ -40,6 +40,7 @@ fn train_with(gpu: &Gpu, dir: &Path, test_every: u32, densify_from: u32, checkpo
         config,
         out: dir.to_path_buf(),
         resume: false,
+        fork: None,
         iters: Some(ITERS),
         stop_after: None,
         quiet: true,

@@ -160,6 +160,7 @@ pub fn train(adapter: Option<&str>, a: &TrainArgs) -> Result<()> {
         config,
         out: out.clone(),
         resume: a.resume,
+        fork: a.fork.clone(),
         iters: a.iters,
         stop_after: a.stop_after,
         quiet: a.quiet,

@@ -24,6 +24,9 @@ pub struct TrainOptions {
     pub out: PathBuf,
     /// Continue from the latest checkpoint in `out` (its config; `iters` may lengthen it).
     pub resume: bool,
+    /// Start a new run from another run's checkpoint (its step, Gaussians, optimiser and
+    /// random state) with this config ([`fork_from`]).
+    pub fork: Option<PathBuf>,
     /// `--iters` as given: on resume the only config value taken from the command line.
     pub iters: Option<u32>,
     /// End at this step (writing a checkpoint) although the schedule is longer.
@@ -230,6 +233,8 @@ fn begin<'g>(gpu: &'g Gpu, opts: &TrainOptions) -> Result<(RunInfo, Trainer<'g>,
         let (c, _) = checkpoint::latest_good(out)?
             .with_context(|| format!("--resume: no ckpt_*.safetensors in {}", out.display()))?;
         Some(c)
+    } else if let Some(f) = &opts.fork {
+        Some(fork_from(f, opts)?)
     } else {
         None
     };
@@ -260,8 +265,80 @@ fn begin<'g>(gpu: &'g Gpu, opts: &TrainOptions) -> Result<(RunInfo, Trainer<'g>,
     trainer.set_run_dir(out);
     write_json(&out.join("config.json"), &effective_config(&trainer.cfg))?;
     write_json(&out.join("run.json"), &run)?;
-    let jsonl = JsonlLog::open(&out.join("log.jsonl"), Some(trainer.step))?;
+    let mut jsonl = JsonlLog::open(&out.join("log.jsonl"), Some(trainer.step))?;
+    if let Some(f) = &opts.fork {
+        copy_log_until(f, trainer.step, &mut jsonl)?;
+    }
     Ok((run, trainer, jsonl))
+}
+
+/// `--fork CKPT`: the checkpoint's state under `opts`' config and run, as if this run had
+/// trained to its step. That is the same as training straight through only when the two
+/// configs act alike up to that step (e.g. a `_gsd` preset forked from its `_fewshot` run
+/// at a step before the prior's `from_step`, from which on it acts); scene, views and seed must match, and the keys whose
+/// values differ are printed.
+fn fork_from(path: &Path, opts: &TrainOptions) -> Result<checkpoint::Checkpoint> {
+    let mut c = checkpoint::load(path).with_context(|| format!("--fork {}", path.display()))?;
+    let (was, now) = (&c.run, &opts.run);
+    if (&was.scene, &was.views) != (&now.scene, &now.views) || c.config.seed != opts.config.seed {
+        bail!(
+            "--fork {}: trained on scene {:?}, views {:?}, seed {}; this run asks for {:?}, \
+             {:?}, seed {}",
+            path.display(),
+            was.scene,
+            was.views,
+            c.config.seed,
+            now.scene,
+            now.views,
+            opts.config.seed
+        );
+    }
+    if c.step >= opts.config.iters {
+        bail!(
+            "--fork {}: its step {} is not before the end of this run's schedule ({})",
+            path.display(),
+            c.step,
+            opts.config.iters
+        );
+    }
+    let changed = changed_keys(&c.config, &opts.config);
+    if !opts.quiet && !changed.is_empty() {
+        eprintln!(
+            "--fork {} at step {}: the config differs in {}",
+            path.display(),
+            c.step,
+            changed.join(", ")
+        );
+    }
+    c.config = opts.config.clone();
+    Ok(c)
+}
+
+/// The top-level config keys whose values differ between `a` and `b`.
+fn changed_keys(a: &TrainConfig, b: &TrainConfig) -> Vec<String> {
+    let (a, b) = (serde_json::to_value(a), serde_json::to_value(b));
+    match (a, b) {
+        (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) => a
+            .iter()
+            .filter(|(k, v)| b.get(*k) != Some(v))
+            .map(|(k, _)| k.clone())
+            .collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// The lines of the forked run's own log up to `step`, so the new log tells the whole story.
+fn copy_log_until(ckpt: &Path, step: u32, jsonl: &mut JsonlLog) -> Result<()> {
+    let Some(log_path) = ckpt.parent().map(|d| d.join("log.jsonl")) else {
+        return Ok(());
+    };
+    if !log_path.is_file() {
+        return Ok(());
+    }
+    for r in log::read_log(&log_path)?.iter().filter(|r| r.step <= step) {
+        jsonl.write(r)?;
+    }
+    Ok(())
 }
 
 /// Creates `dir` and its missing parents; returns those it created, outermost first.
