@@ -47,18 +47,22 @@ fn ok(o: Output) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
-#[test]
-fn a_gsd_run_forked_before_from_step_equals_the_straight_run() {
-    let (straight, none, forked) = (tmp("straight"), tmp("none"), tmp("forked"));
-    ok(gsd(&[&GSD[..], &["--prior", "gsd"]].concat(), &straight));
-    // the same config with the prior off, stopped where the prior would start
+/// The same config with the prior off, stopped before the prior would start: its checkpoint.
+fn prior_free_to_step_20(out: &Path) -> PathBuf {
     let off = [
         &GSD[..],
         &["--set", "gsd.enabled=false", "--stop-after", "20"],
     ]
     .concat();
-    ok(gsd(&off, &none));
-    let ckpt = none.join("ckpt_000020.safetensors");
+    ok(gsd(&off, out));
+    out.join("ckpt_000020.safetensors")
+}
+
+#[test]
+fn a_gsd_run_forked_before_from_step_equals_the_straight_run() {
+    let (straight, none, forked) = (tmp("straight"), tmp("none"), tmp("forked"));
+    ok(gsd(&[&GSD[..], &["--prior", "gsd"]].concat(), &straight));
+    let ckpt = prior_free_to_step_20(&none);
     let fork = [
         &GSD[..],
         &["--prior", "gsd", "--fork", ckpt.to_str().unwrap()],
@@ -87,13 +91,7 @@ fn a_gsd_run_forked_before_from_step_equals_the_straight_run() {
 #[test]
 fn a_fork_that_cannot_be_the_same_run_is_refused_and_leaves_nothing() {
     let none = tmp("src");
-    let off = [
-        &GSD[..],
-        &["--set", "gsd.enabled=false", "--stop-after", "20"],
-    ]
-    .concat();
-    ok(gsd(&off, &none));
-    let ckpt = none.join("ckpt_000020.safetensors");
+    let ckpt = prior_free_to_step_20(&none);
     let ckpt = ckpt.to_str().unwrap();
     // the same schedule cut to the checkpoint's step
     let mut short = GSD.to_vec();

@@ -147,11 +147,7 @@ impl Objective for Binocular {
         enc: &mut wgpu::CommandEncoder,
         grads: &mut ImageGrads,
     ) -> Result<()> {
-        let (w, h) = (cx.cam.width, cx.cam.height);
-        self.size = (w, h);
-        let out = self
-            .out
-            .get_or_make(w, h, || BinocularOutput::new(cx.gpu, w, h));
+        let out = self.out.for_view(cx, &mut self.size, BinocularOutput::new);
         let params = BinocularParams {
             fb: cx.cam.fx * self.shift,
             weight: self.cfg.weight,

@@ -192,6 +192,19 @@ impl<T> BySize<T> {
         self.0.entry((w, h)).or_insert_with(make)
     }
 
+    /// The output for the train view's size (made by `make(gpu, w, h)` at first use); `size`
+    /// remembers that size for the objective's `record`.
+    pub fn for_view(
+        &mut self,
+        cx: &StepCtx,
+        size: &mut (u32, u32),
+        make: impl FnOnce(&Gpu, u32, u32) -> T,
+    ) -> &T {
+        let (w, h) = (cx.cam.width, cx.cam.height);
+        *size = (w, h);
+        self.0.entry((w, h)).or_insert_with(|| make(cx.gpu, w, h))
+    }
+
     pub fn get(&self, w: u32, h: u32) -> Option<&T> {
         self.0.get(&(w, h))
     }

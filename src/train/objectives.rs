@@ -38,8 +38,7 @@ impl Photometric {
         enc: &mut wgpu::CommandEncoder,
     ) -> Result<ImageGrads> {
         let (w, h) = (cx.cam.width, cx.cam.height);
-        self.size = (w, h);
-        let out = self.out.get_or_make(w, h, || LossOutput::new(cx.gpu, w, h));
+        let out = self.out.for_view(cx, &mut self.size, LossOutput::new);
         self.loss.forward_backward_into(
             cx.gpu,
             enc,
@@ -125,11 +124,7 @@ impl Objective for DepthCorrelation {
         enc: &mut wgpu::CommandEncoder,
         grads: &mut ImageGrads,
     ) -> Result<()> {
-        let (w, h) = (cx.cam.width, cx.cam.height);
-        self.size = (w, h);
-        let out = self
-            .out
-            .get_or_make(w, h, || DepthLossOutput::new(cx.gpu, w, h));
+        let out = self.out.for_view(cx, &mut self.size, DepthLossOutput::new);
         let mono = &cx.mono[&cx.view];
         self.loss.forward_backward_into(
             cx.gpu,
