@@ -59,19 +59,23 @@ fn fd_grads(cfg: &ParamRegConfig, o: &[f64], s: &[f64]) -> (Vec<f64>, Vec<f64>) 
     (go, gs)
 }
 
+/// `n` random Gaussians of `seed`, uploaded, with zero gradients.
+fn on_device(gpu: &gsd::gpu::Gpu, n: usize, seed: u64) -> (Splats, GpuSplats, GpuGrads) {
+    let s = splats(n, &mut Rng::new(seed));
+    let gs = GpuSplats::upload(gpu, &s).unwrap();
+    let grads = GpuGrads::new(gpu, &gs);
+    (s, gs, grads)
+}
+
 #[test]
 fn the_gradient_matches_finite_differences_and_adds_into_the_existing_one() {
-    let gpu = common::gpu();
-    let ctx = common::ctx();
-    let mut rng = Rng::new(7);
+    let (gpu, ctx) = (common::gpu(), common::ctx());
     let n = 300;
-    let s = splats(n, &mut rng);
+    let (s, gs, grads) = on_device(&gpu, n, 7);
     let cfg = ParamRegConfig {
         opacity: 0.3,
         scale: 0.7,
     };
-    let gs = GpuSplats::upload(&gpu, &s).unwrap();
-    let grads = GpuGrads::new(&gpu, &gs);
     // gradients already there (the render's) stay: the term adds to them (a prior value of
     // the gradients' own size, so that f32 keeps the sum's digits)
     let prior = 1e-3f32;
@@ -92,17 +96,13 @@ fn the_gradient_matches_finite_differences_and_adds_into_the_existing_one() {
 
 #[test]
 fn a_step_along_the_gradient_lowers_the_loss_and_one_against_it_raises_it() {
-    let gpu = common::gpu();
-    let ctx = common::ctx();
-    let mut rng = Rng::new(11);
+    let (gpu, ctx) = (common::gpu(), common::ctx());
     let n = 200;
-    let s = splats(n, &mut rng);
+    let (s, gs, grads) = on_device(&gpu, n, 11);
     let cfg = ParamRegConfig {
         opacity: 1.0,
         scale: 1.0,
     };
-    let gs = GpuSplats::upload(&gpu, &s).unwrap();
-    let grads = GpuGrads::new(&gpu, &gs);
     let l0 = ctx
         .scalar(&add_param_reg(&ctx, &cfg, &gs, &grads).unwrap())
         .unwrap() as f64;
